@@ -1,0 +1,26 @@
+"""Project-wide pytest set-up: loopback-only DDS, a ROS_DOMAIN_ID of this run, slow marker."""
+from __future__ import annotations
+
+import os
+import random
+
+import pytest
+
+# Everything a test starts inherits these: discovery stays on this host, and this run's
+# domain id is not shared with a concurrent run (scripts/run_tests.sh picks one too).
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--run-slow", action="store_true", default=False,
+                     help="also run tests marked slow (larger validation cases)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--run-slow") or os.environ.get("GRAN_RUN_SLOW") == "1":
+        return
+    skip = pytest.mark.skip(reason="slow validation case: run with --run-slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

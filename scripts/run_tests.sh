@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# `make test`: linter, then pytest over tests/ and every package's test/ directory, with
+# its own ROS_DOMAIN_ID and loopback-only discovery; one summary line at the end.
+set -uo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+set +u; . ./env.sh; set -u
+# A domain id of this run only (1..101), so that concurrent runs on one host do not mix.
+export ROS_DOMAIN_ID="${GRAN_TEST_DOMAIN_ID:-$(( 1 + ($$ + $(date +%s)) % 101 ))}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+t0=$(date +%s)
+echo "== ruff check (linter)"
+ruff check . && lint=ok || lint=FAILED
+echo "== pytest (ROS_DOMAIN_ID=$ROS_DOMAIN_ID)"
+report="$ROOT/ros_ws/log/pytest-last.txt"
+mkdir -p "$(dirname "$report")"
+python -m pytest tests src/*/test "$@" 2>&1 | tee "$report"
+rc_py=${PIPESTATUS[0]}
+summary=$(grep -E '^=+ .*(passed|failed|error).* in .*=+$' "$report" | tail -1 | sed 's/=//g; s/^ *//; s/ *$//')
+status=PASSED
+[[ $lint == ok && $rc_py == 0 ]] || status=FAILED
+echo "make test: $status (lint: $lint; pytest: ${summary:-no result}; total $(( $(date +%s) - t0 )) s)"
+[[ $status == PASSED ]]

@@ -1,0 +1,240 @@
+"""Granular system on the stacked state: transition F(X, u) and its structured Jacobian.
+
+Paper, section "Learned Dynamics and Optimal Control", eq. (state-space matrix) and
+(Jacobian matrix). With the layout of :mod:`gran_ddp.stacked_state` (C+1 frames oldest first,
+each ``[z (2m), box (2)]``) and control ``u = [a_x]`` [m/s^2]::
+
+    X_{k+1}[frame j]        = X_k[frame j+1]                       j = 0..C-1   (shift, M)
+    X_{k+1}[C, reduced]     = predict_reduced(z_hist, box_hist, u)              (learned)
+    X_{k+1}[C, box]         = 2 b_C - b_{C-1} + [u dt^2, 0]                     (integrator)
+
+The Jacobian ``A = dF/dX`` [n, n] and ``B = dF/du`` [n, 1] are assembled from the analytic
+shift and integrator blocks; only the 2m rows of the model block are computed by autodiff,
+with ``torch.func.jacrev`` vmapped over the horizon (one batched call for all N steps).
+A full autodiff Jacobian of F (:meth:`GranularSystem.autodiff_jacobians`) is kept for tests.
+
+The learned model is any object with ``history`` (C), ``num_modes`` (m), ``dt`` [s] and
+``predict_reduced(z_hist [B, C+1, m, 2], box_hist [B, C+1, 2], u [B]) -> z_next [B, m, 2]``
+(torch, differentiable). This module never imports gran_model.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch.func import jacrev, vmap
+
+from gran_ddp.stacked_state import StackedLayout
+
+__all__ = ["GranularSystem", "ReducedModel"]
+
+
+class ReducedModel(Protocol):
+    """Contract of the learned model (implemented by gran_model's LearnedModel)."""
+
+    history: int
+    num_modes: int
+    dt: float
+
+    def predict_reduced(
+        self, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor
+    ) -> torch.Tensor:
+        """``z_next`` [B, m, 2] from ``z_hist`` [B, C+1, m, 2], ``box_hist`` [B, C+1, 2],
+        ``u`` [B] (box x acceleration [m/s^2])."""
+        ...
+
+
+def _infer_dtype(model: Any) -> torch.dtype:
+    params = getattr(model, "parameters", None)
+    if callable(params):
+        try:
+            p = next(iter(params()))
+            return p.dtype
+        except (StopIteration, TypeError):
+            pass
+    return torch.float64
+
+
+class GranularSystem:
+    """Dynamics object for :func:`gran_ddp.ilqr.solve` (state_dim n, control_dim 1).
+
+    ``dtype`` is the torch dtype the model is evaluated in (default: that of the model's
+    parameters, else float64); the numpy interface is always float64. ``jacobian_method``:
+    ``"vmap"`` (jacrev + vmap), ``"loop"`` (2m reverse passes through one batched forward;
+    for models that vmap cannot trace) or ``"auto"`` (vmap, falling back to loop).
+    """
+
+    control_dim = 1
+
+    def __init__(
+        self,
+        model: ReducedModel,
+        *,
+        dtype: torch.dtype | None = None,
+        device: str | torch.device = "cpu",
+        jacobian_method: str = "auto",
+    ) -> None:
+        for attr in ("history", "num_modes", "dt", "predict_reduced"):
+            if not hasattr(model, attr):
+                raise TypeError(f"model lacks attribute {attr!r} of the predict_reduced contract")
+        if jacobian_method not in ("auto", "vmap", "loop"):
+            raise ValueError(
+                f"jacobian_method must be 'auto', 'vmap' or 'loop', got {jacobian_method!r}"
+            )
+        self.model = model
+        self.layout = StackedLayout(int(model.num_modes), int(model.history))
+        self.dt = float(model.dt)
+        if not self.dt > 0:
+            raise ValueError(f"model.dt must be > 0, got {model.dt}")
+        self.state_dim = self.layout.n
+        self.dtype = dtype or _infer_dtype(model)
+        self.device = torch.device(device)
+        self.jacobian_method = jacobian_method
+        self._A_const, self._B_const = self._constant_blocks()
+
+    # ---------------------------------------------------------------- structure
+    def _constant_blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic part of A [n, n] and B [n, 1] (model rows left zero)."""
+        L, n = self.layout, self.layout.n
+        A = np.zeros((n, n))
+        bl = L.block
+        for j in range(L.history):  # shift: new frame j = old frame j+1
+            A[j * bl : (j + 1) * bl, (j + 1) * bl : (j + 2) * bl] = np.eye(bl)
+        new_box, box_c, box_cm1 = L.box_slice(-1), L.box_slice(-1), L.box_slice(-2)
+        A[new_box, box_c] = 2.0 * np.eye(2)
+        A[new_box, box_cm1] = -np.eye(2)
+        B = np.zeros((n, 1))
+        B[L.box_x_index(-1), 0] = self.dt**2
+        return A, B
+
+    # ---------------------------------------------------------------- torch transition
+    def _tensor(self, a: np.ndarray | torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=self.dtype, device=self.device)
+
+    def _model_rows(self, X: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Predicted newest reduced coordinates [B, 2m] from ``X`` [B, n], ``u`` [B]."""
+        L = self.layout
+        blocks = X.reshape(X.shape[0], L.num_frames, L.block)
+        z_hist = blocks[..., : 2 * L.num_modes].reshape(X.shape[0], L.num_frames, L.num_modes, 2)
+        box_hist = blocks[..., 2 * L.num_modes :]
+        z_next = self.model.predict_reduced(z_hist, box_hist, u)
+        return z_next.reshape(X.shape[0], 2 * L.num_modes)
+
+    def step_torch(self, X: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
+        """F(X, u): ``X`` [B, n], ``U`` [B, 1] -> ``X_next`` [B, n] (differentiable)."""
+        L = self.layout
+        u = U.reshape(X.shape[0])
+        z_next = self._model_rows(X, u)
+        blocks = X.reshape(X.shape[0], L.num_frames, L.block)
+        b_c, b_cm1 = blocks[:, -1, 2 * L.num_modes :], blocks[:, -2, 2 * L.num_modes :]
+        accel = torch.stack([u * self.dt**2, torch.zeros_like(u)], dim=-1)
+        b_next = 2.0 * b_c - b_cm1 + accel
+        new_block = torch.cat([z_next, b_next], dim=-1)
+        return torch.cat([X[:, L.block :], new_block], dim=-1)
+
+    # ---------------------------------------------------------------- numpy interface
+    def _check(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        X = np.asarray(X, dtype=np.float64)
+        U = np.asarray(U, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.state_dim:
+            raise ValueError(f"X must have shape [B, {self.state_dim}], got {X.shape}")
+        U = U.reshape(X.shape[0], 1) if U.size == X.shape[0] else U
+        if U.shape != (X.shape[0], 1):
+            raise ValueError(f"U must have shape [{X.shape[0]}, 1], got {U.shape}")
+        return X, U
+
+    def step(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Batched transition: ``X`` [B, n], ``U`` [B, 1] -> [B, n] (float64 numpy)."""
+        X, U = self._check(X, U)
+        with torch.no_grad():
+            out = self.step_torch(self._tensor(X), self._tensor(U))
+        return out.cpu().numpy().astype(np.float64)
+
+    def f(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
+        """One transition: ``x`` [n], ``u`` [1] -> [n] (time-invariant, k unused)."""
+        return self.step(np.asarray(x)[None], np.asarray(u).reshape(1, 1))[0]
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """States [N+1, n] from ``x0`` [n] and controls ``U`` [N, 1]."""
+        U = np.asarray(U, dtype=np.float64).reshape(-1, 1)
+        X = np.empty((U.shape[0] + 1, self.state_dim))
+        X[0] = x0
+        for k in range(U.shape[0]):
+            X[k + 1] = self.f(X[k], U[k], k)
+        return X
+
+    # ---------------------------------------------------------------- Jacobians
+    def model_jacobians(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Model block ``d z_next / dX`` [N, 2m, n] and ``d z_next / du`` [N, 2m, 1]."""
+        X, U = self._check(X, U)
+        Xt, ut = self._tensor(X), self._tensor(U[:, 0])
+        method = self.jacobian_method
+        if method in ("auto", "vmap"):
+            try:
+                return self._model_jacobians_vmap(Xt, ut)
+            except Exception:  # noqa: BLE001 - vmap cannot trace every model; see "loop"
+                if method == "vmap":
+                    raise
+                self.jacobian_method = "loop"
+        return self._model_jacobians_loop(Xt, ut)
+
+    def _model_jacobians_vmap(
+        self, Xt: torch.Tensor, ut: torch.Tensor
+    ) -> tuple[np.ndarray, np.ndarray]:
+        def single(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            return self._model_rows(x[None], u[None])[0]
+
+        jx, ju = vmap(jacrev(single, argnums=(0, 1)))(Xt, ut)
+        return (
+            jx.detach().cpu().numpy().astype(np.float64),
+            ju.detach().cpu().numpy().astype(np.float64)[:, :, None],
+        )
+
+    def _model_jacobians_loop(
+        self, Xt: torch.Tensor, ut: torch.Tensor
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # Samples of the batch are independent, so the gradient of sum_b out[b, i] with
+        # respect to the inputs holds row i of every sample's Jacobian.
+        Xg = Xt.clone().requires_grad_(True)
+        ug = ut.clone().requires_grad_(True)
+        with torch.enable_grad():
+            out = self._model_rows(Xg, ug)
+            rows_x, rows_u = [], []
+            for i in range(out.shape[1]):
+                gx, gu = torch.autograd.grad(out[:, i].sum(), (Xg, ug), retain_graph=True,
+                                             allow_unused=True)
+                rows_x.append(torch.zeros_like(Xg) if gx is None else gx)
+                rows_u.append(torch.zeros_like(ug) if gu is None else gu)
+        jx = torch.stack(rows_x, dim=1)
+        ju = torch.stack(rows_u, dim=1)
+        return (
+            jx.detach().cpu().numpy().astype(np.float64),
+            ju.detach().cpu().numpy().astype(np.float64)[:, :, None],
+        )
+
+    def jacobians(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Structured ``A`` [N, n, n] and ``B`` [N, n, 1] at ``X`` [N, n], ``U`` [N, 1]."""
+        X, U = self._check(X, U)
+        jx, ju = self.model_jacobians(X, U)
+        N = X.shape[0]
+        rows = self.layout.reduced_slice(-1)
+        A = np.repeat(self._A_const[None], N, axis=0)
+        B = np.repeat(self._B_const[None], N, axis=0)
+        A[:, rows, :] = jx
+        B[:, rows, :] = ju
+        return A, B
+
+    def autodiff_jacobians(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Full autodiff Jacobian of F (all n rows) [N, n, n], [N, n, 1]; for tests."""
+        X, U = self._check(X, U)
+
+        def single(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            return self.step_torch(x[None], u[None])[0]
+
+        jx, ju = vmap(jacrev(single, argnums=(0, 1)))(self._tensor(X), self._tensor(U))
+        return (
+            jx.detach().cpu().numpy().astype(np.float64),
+            ju.detach().cpu().numpy().astype(np.float64),
+        )

@@ -1,0 +1,102 @@
+"""`ros2 run gran_model evaluate --model M --data DIR [--out OUT]`: evaluate a learned model.
+
+One-step and full-rollout errors (all controlled frames) in subspace and full space, per
+episode and aggregated, for the learned model and the baselines (constant velocity; linear
+ridge model of the reduced dynamics). Writes OUT/evaluation.json, evaluation.md, rollout.png.
+
+Episodes: if DIR is the dataset the model was trained on (same manifest hash), the
+held-out validation split is evaluated by default (--split val|train|all); for any other
+dataset all its episodes are evaluated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--model", required=True, help="model directory")
+    p.add_argument("--data", required=True, help="dataset directory (with manifest.json)")
+    p.add_argument("--out", default=None, help="output directory (default MODEL/evaluation)")
+    p.add_argument("--split", choices=("val", "train", "all"), default="val",
+                   help="which episodes of the training dataset to evaluate")
+    p.add_argument("--limit", type=int, default=None, help="evaluate at most N episodes")
+    p.add_argument("--no-baselines", action="store_true", help="evaluate only the model")
+    p.add_argument("--ridge", type=float, default=1e-6,
+                   help="lambda of the linear baseline if it must be refitted")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    from gran_model.baselines import ConstantVelocity, LinearDynamics
+    from gran_model.data import load_dataset, make_windows, reduce_episode
+    from gran_model.evaluation import evaluate, write_report
+    from gran_model.model_io import ModelLoadError, load_model
+
+    try:
+        model = load_model(args.model, device=args.device)
+        episodes, info = load_dataset(args.data)
+    except (ModelLoadError, ValueError, FileNotFoundError, ImportError) as exc:
+        print(f"evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    meta = model.metadata
+    training = meta.get("training", {})
+    same = meta.get("dataset", {}).get("manifest_sha256") == info["manifest_sha256"]
+    by_id = {e.episode_id: e for e in episodes}
+    if same and args.split != "all":
+        wanted = training.get("val_episodes" if args.split == "val" else "train_episodes", [])
+        selection = [by_id[i] for i in wanted if i in by_id]
+        note = f"{args.split} split of the training dataset"
+    else:
+        selection = list(episodes)
+        note = "all episodes" + ("" if same else " (dataset differs from the training data)")
+    if args.limit is not None:
+        selection = selection[: args.limit]
+    if not selection:
+        print("evaluate: error: no episodes to evaluate", file=sys.stderr)
+        return 2
+    C, nb = model.history, model.config.num_box_particles
+    try:
+        reduced = [reduce_episode(e, model.pca, nb) for e in selection]
+    except ValueError as exc:
+        print(f"evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    predictors: dict[str, object] = {"gnn": model}
+    linear_note = "not evaluated"
+    if not args.no_baselines:
+        predictors["constant_velocity"] = ConstantVelocity()
+        lin_path = Path(args.model) / "linear_baseline.npz"
+        if lin_path.is_file():
+            predictors["linear"] = LinearDynamics.load(lin_path)
+            linear_note = "fitted at training time on the training split"
+        else:
+            train_eps = [by_id[i] for i in training.get("train_episodes", []) if i in by_id]
+            if train_eps:
+                tw = make_windows([reduce_episode(e, model.pca, nb) for e in train_eps], C)
+                predictors["linear"] = LinearDynamics.fit(tw, args.ridge)
+                linear_note = f"refitted on {len(train_eps)} training episodes"
+    results = evaluate(predictors, reduced, model.pca, C)
+    out = Path(args.out) if args.out else Path(args.model) / "evaluation"
+    paths = write_report(results, reduced, model.pca, out, extra={
+        "model_id": model.model_id, "model_dir": str(Path(args.model).resolve()),
+        "data_dir": info["directory"], "manifest_sha256": info["manifest_sha256"],
+        "selection": note, "linear_baseline": linear_note,
+    })
+    agg = results["models"]["gnn"]["rollout"]["aggregate"]
+    print(f"evaluated {len(reduced)} episodes ({note}); gnn rollout RMSE subspace "
+          f"{1e3 * agg['subspace_rmse_mean']['mean']:.4f} e-3 m, full "
+          f"{1e3 * agg['full_rmse_mean']['mean']:.4f} e-3 m; report {paths['markdown']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""Graph network simulator of the reduced granular dynamics (encode-process-decode).
+
+After Sanchez-Gonzalez et al. 2020, "Learning to simulate complex physics with graph
+networks" (GNS), as used by the paper on PCA-reduced particles. Pipeline:
+
+1. preprocess: nodes = m reduced particles + n_b rigid box particles (box frame, constant),
+   FULLY CONNECTED (every ordered pair i != j is an edge; no radius, as the paper notes that
+   subspace relations are not proximity based). Node features: normalised position,
+   C normalised finite-difference velocities (zero for the box), a learned type embedding
+   (type 0 = box; reduced particles: one type per mode, or one shared "sand" type) and the
+   normalised global features [box position, velocity, acceleration, commanded u].
+   Edge features: displacement p_i - p_j of the receiver i from the sender j in normalised
+   node coordinates and its length.
+2. encode: node and edge MLPs to a latent of size L.
+3. process: M interaction-network steps with residual connections and unshared weights,
+   e_ij += phi_e([e_ij, v_i, v_j]);  v_i += phi_v([v_i, sum_j e_ij]).
+4. decode: an MLP gives the normalised acceleration label of every reduced particle.
+5. postprocess: a = out * acc_std + acc_mean (= z_{k+1} - 2 z_k + z_{k-1}); semi-implicit
+   Euler with dt absorbed: z_{k+1} = z_k + (z_k - z_{k-1}) + a.
+
+MLPs: `mlp_layers` hidden layers of width `mlp_hidden`, ReLU, LayerNorm on the output of
+the encoders and processor MLPs (not the decoder), as in GNS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from gran_model.features import NormStats
+
+
+@dataclass(frozen=True)
+class GNSConfig:
+    """Architecture of the GNN (all sizes are counts).
+
+    Attributes:
+        num_modes: m, reduced particles.
+        history: C, velocities of history (C+1 positions).
+        num_box_particles: n_b, rigid box nodes.
+        latent: L, latent size of nodes and edges.
+        mlp_hidden: width of the MLP hidden layers.
+        mlp_layers: hidden layers per MLP.
+        mp_steps: M, message-passing steps.
+        type_embedding: size of the particle type embedding.
+        per_mode_types: one type per mode (True) or one shared type for reduced particles.
+        dt: frame period (s), for the global box velocity and acceleration features.
+    """
+
+    num_modes: int = 8
+    history: int = 5
+    num_box_particles: int = 16
+    latent: int = 64
+    mlp_hidden: int = 64
+    mlp_layers: int = 2
+    mp_steps: int = 3
+    type_embedding: int = 8
+    per_mode_types: bool = True
+    dt: float = 1.0 / 60.0
+
+    def __post_init__(self) -> None:
+        checks = {
+            "num_modes": (self.num_modes, 1), "history": (self.history, 2),
+            "num_box_particles": (self.num_box_particles, 1), "latent": (self.latent, 1),
+            "mlp_hidden": (self.mlp_hidden, 1), "mlp_layers": (self.mlp_layers, 0),
+            "mp_steps": (self.mp_steps, 0), "type_embedding": (self.type_embedding, 1),
+        }
+        for name, (value, low) in checks.items():
+            if int(value) != value or value < low:
+                raise ValueError(f"GNSConfig.{name} must be an integer >= {low}, got {value}")
+        if not self.dt > 0:
+            raise ValueError(f"GNSConfig.dt must be > 0 s, got {self.dt}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> GNSConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown GNSConfig keys {sorted(unknown)}; allowed {sorted(known)}")
+        return cls(**data)
+
+
+def mlp(inp: int, out: int, hidden: int, layers: int, layer_norm: bool) -> nn.Sequential:
+    """MLP with `layers` ReLU hidden layers; optional LayerNorm on the output."""
+    mods: list[nn.Module] = []
+    width = inp
+    for _ in range(layers):
+        mods += [nn.Linear(width, hidden), nn.ReLU()]
+        width = hidden
+    mods.append(nn.Linear(width, out))
+    if layer_norm:
+        mods.append(nn.LayerNorm(out))
+    return nn.Sequential(*mods)
+
+
+class InteractionBlock(nn.Module):
+    """One message-passing step on a dense fully connected graph (residual updates)."""
+
+    def __init__(self, latent: int, hidden: int, layers: int) -> None:
+        super().__init__()
+        self.edge_mlp = mlp(3 * latent, latent, hidden, layers, layer_norm=True)
+        self.node_mlp = mlp(2 * latent, latent, hidden, layers, layer_norm=True)
+
+    def forward(self, v: torch.Tensor, e: torch.Tensor, mask: torch.Tensor) -> tuple:
+        """v: [B, N, L] nodes; e: [B, N, N, L] edges (receiver, sender); mask: [N, N, 1]."""
+        N = v.shape[1]
+        recv = v[:, :, None, :].expand(-1, -1, N, -1)
+        send = v[:, None, :, :].expand(-1, N, -1, -1)
+        e = e + self.edge_mlp(torch.cat([e, recv, send], dim=-1))
+        agg = (e * mask).sum(dim=2)
+        v = v + self.node_mlp(torch.cat([v, agg], dim=-1))
+        return v, e
+
+
+def _buffer(x: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=torch.float32)
+
+
+class GNS(nn.Module):
+    """Encode-process-decode GNN of the reduced dynamics with its normalisation buffers."""
+
+    def __init__(self, config: GNSConfig, stats: NormStats) -> None:
+        super().__init__()
+        if stats.num_modes != config.num_modes:
+            raise ValueError(
+                f"stats have {stats.num_modes} modes, config num_modes={config.num_modes}"
+            )
+        self.config = config
+        c = config
+        for name in ("pos_mean", "pos_std", "vel_mean", "vel_std", "acc_mean", "acc_std",
+                     "bp_mean", "bp_std", "glob_mean", "glob_std"):
+            self.register_buffer(name, _buffer(getattr(stats, name)))
+        num_types = (c.num_modes + 1) if c.per_mode_types else 2
+        types = torch.zeros(c.num_modes + c.num_box_particles, dtype=torch.long)
+        types[: c.num_modes] = torch.arange(1, c.num_modes + 1) if c.per_mode_types else 1
+        self.register_buffer("node_types", types, persistent=False)
+        n = c.num_modes + c.num_box_particles
+        self.register_buffer("edge_mask", (1.0 - torch.eye(n))[:, :, None], persistent=False)
+        self.type_embedding = nn.Embedding(num_types, c.type_embedding)
+        node_in = 2 + 2 * c.history + 7 + c.type_embedding
+        self.node_encoder = mlp(node_in, c.latent, c.mlp_hidden, c.mlp_layers, True)
+        self.edge_encoder = mlp(3, c.latent, c.mlp_hidden, c.mlp_layers, True)
+        self.processor = nn.ModuleList(
+            InteractionBlock(c.latent, c.mlp_hidden, c.mlp_layers) for _ in range(c.mp_steps)
+        )
+        self.decoder = mlp(c.latent, 2, c.mlp_hidden, c.mlp_layers, False)
+
+    def stats(self) -> NormStats:
+        """The normalisation statistics held in the buffers (float64 numpy)."""
+        return NormStats(**{
+            k: getattr(self, k).detach().cpu().double().numpy()
+            for k in ("pos_mean", "pos_std", "vel_mean", "vel_std", "acc_mean", "acc_std",
+                      "bp_mean", "bp_std", "glob_mean", "glob_std")
+        })
+
+    def check_inputs(self, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor,
+                     box_particles: torch.Tensor) -> None:
+        c = self.config
+        B = z_hist.shape[0]
+        if tuple(z_hist.shape[1:]) != (c.history + 1, c.num_modes, 2):
+            raise ValueError(f"z_hist must be [B, C+1={c.history + 1}, m={c.num_modes}, 2], "
+                             f"got {tuple(z_hist.shape)}")
+        if tuple(box_hist.shape) != (B, c.history + 1, 2):
+            raise ValueError(f"box_hist must be [B={B}, C+1={c.history + 1}, 2], "
+                             f"got {tuple(box_hist.shape)}")
+        if tuple(u.shape) != (B,):
+            raise ValueError(f"u must be [B={B}], got {tuple(u.shape)}")
+        if box_particles.shape[-2:] != (c.num_box_particles, 2) or box_particles.ndim not in (
+                2, 3):
+            raise ValueError(f"box_particles must be [n_b={c.num_box_particles}, 2] or "
+                             f"[B, n_b, 2], got {tuple(box_particles.shape)}")
+
+    def normalised_acceleration(
+        self, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor,
+        box_particles: torch.Tensor,
+    ) -> torch.Tensor:
+        """Network output: the normalised acceleration label of every reduced particle.
+
+        Args:
+            z_hist: [B, C+1, m, 2] reduced coordinates, oldest first (m).
+            box_hist: [B, C+1, 2] box positions (world, m).
+            u: [B] commanded box x acceleration of the predicted step (m/s^2).
+            box_particles: [n_b, 2] or [B, n_b, 2] rigid box particles (box frame, m).
+
+        Returns:
+            [B, m, 2] (z_{k+1} - 2 z_k + z_{k-1} - acc_mean) / acc_std.
+        """
+        c = self.config
+        B = z_hist.shape[0]
+        m, nb, C = c.num_modes, c.num_box_particles, c.history
+        vel = (z_hist[:, 1:] - z_hist[:, :-1] - self.vel_mean) / self.vel_std  # [B, C, m, 2]
+        vel = vel.permute(0, 2, 1, 3).reshape(B, m, 2 * C)
+        pos = (z_hist[:, -1] - self.pos_mean) / self.pos_std  # [B, m, 2]
+        if box_particles.ndim == 2:
+            box_particles = box_particles.expand(B, nb, 2)
+        bpos = (box_particles - self.bp_mean) / self.bp_std  # [B, nb, 2]
+        b = box_hist
+        glob = torch.cat([
+            b[:, -1], (b[:, -1] - b[:, -2]) / c.dt,
+            (b[:, -1] - 2.0 * b[:, -2] + b[:, -3]) / c.dt**2, u[:, None],
+        ], dim=-1)
+        glob = (glob - self.glob_mean) / self.glob_std  # [B, 7]
+        P = torch.cat([pos, bpos], dim=1)  # [B, N, 2]
+        N = m + nb
+        vel_all = torch.cat([vel, vel.new_zeros(B, nb, 2 * C)], dim=1)
+        emb = self.type_embedding(self.node_types).to(z_hist.dtype).expand(B, N, -1)
+        node_feat = torch.cat([P, vel_all, glob[:, None, :].expand(B, N, 7), emb], dim=-1)
+        disp = P[:, :, None, :] - P[:, None, :, :]  # [B, N, N, 2], receiver - sender
+        dist = torch.sqrt((disp**2).sum(-1, keepdim=True) + 1e-12)
+        edge_feat = torch.cat([disp, dist], dim=-1)
+        v = self.node_encoder(node_feat)
+        e = self.edge_encoder(edge_feat)
+        mask = self.edge_mask.to(v.dtype)
+        for block in self.processor:
+            v, e = block(v, e, mask)
+        return self.decoder(v[:, :m])
+
+    def forward(
+        self, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor,
+        box_particles: torch.Tensor,
+    ) -> torch.Tensor:
+        """Next reduced coordinates z_{k+1} [B, m, 2] (semi-implicit Euler, dt absorbed)."""
+        a = self.normalised_acceleration(z_hist, box_hist, u, box_particles)
+        a = a * self.acc_std + self.acc_mean
+        return 2.0 * z_hist[:, -1] - z_hist[:, -2] + a

@@ -1,0 +1,431 @@
+"""Training of the learned reduced dynamics (paper section GNN Training).
+
+Pipeline: split the episodes (held-out validation episodes) -> fit PCA on the training
+episodes only -> project -> windows -> normalisation statistics -> train the GNN on the
+normalised acceleration label with random-walk noise on the input history -> every
+`eval_every` epochs evaluate the validation one-step loss and the validation ROLLOUT error
+(all controlled frames, subspace RMSE) -> keep the best model by rollout error, early
+stopping after `patience` evaluations without improvement.
+
+Training noise (as GNS): a random walk on the positions of the input history, with
+per-step std noise_scale * vel_std / sqrt(C) per mode and axis (so the last frame's noise
+has std noise_scale * vel_std); the label is corrected for the velocity noise only:
+a_target = z_{k+1} - 2 (z_k + n_k) + (z_{k-1} + n_{k-1}) + n_k.
+
+Output directory: model.pt + metadata.json (model_io), checkpoint.pt (resume),
+train_log.csv, loss.png, rollout.png, pca_variance.png, linear_baseline.npz.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gran_model.baselines import LinearDynamics
+from gran_model.data import (
+    ReducedEpisode, Windows, as_episode, episode_frame_dt, make_windows, reduce_episode,
+    split_episodes,
+)
+from gran_model.evaluation import rollout_batch
+from gran_model.features import compute_stats
+from gran_model.gnn import GNS, GNSConfig
+from gran_model.model_io import save_model
+from gran_model.pca import PCABasis, fit_pca, plot_cumulative_variance
+from gran_model.transition import LearnedModel
+
+CHECKPOINT_FILE = "checkpoint.pt"
+LOG_FILE = "train_log.csv"
+LOG_FIELDS = ("epoch", "step", "lr", "train_loss", "val_loss", "val_rollout_rmse",
+              "best_val_rollout_rmse", "elapsed_s")
+
+
+@dataclass
+class TrainConfig:
+    """Training configuration (sizes are counts; lr per step; times in epochs)."""
+
+    num_modes: int = 8
+    variance: float | None = None  # if set, PCA keeps modes up to this variance fraction
+    history: int = 5
+    num_box_particles: int = 16
+    latent: int = 64
+    mlp_hidden: int = 64
+    mlp_layers: int = 2
+    mp_steps: int = 3
+    type_embedding: int = 8
+    per_mode_types: bool = True
+    epochs: int = 100
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_final: float = 1e-5  # exponential decay from lr to lr_final over `epochs`
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0  # max gradient norm (0: off)
+    noise_scale: float = 0.1
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    seed: int = 0
+    eval_every: int = 1
+    patience: int = 15  # evaluations without improvement of the rollout error
+    max_val_episodes: int = 32  # rollouts per evaluation (cost control)
+    ridge: float = 1e-6  # linear baseline
+    threads: int = 0  # torch threads (0: leave torch's default)
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not (self.lr > 0 and self.lr_final > 0):
+            raise ValueError(f"lr and lr_final must be > 0, got {self.lr}, {self.lr_final}")
+        if self.noise_scale < 0:
+            raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
+        if self.eval_every < 1 or self.patience < 1:
+            raise ValueError("eval_every and patience must be >= 1")
+        if self.device != "cpu" and not self.device.startswith("cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda[:i]', got {self.device!r}")
+
+    def gns_config(self, num_modes: int, dt: float) -> GNSConfig:
+        return GNSConfig(num_modes=num_modes, history=self.history,
+                         num_box_particles=self.num_box_particles, latent=self.latent,
+                         mlp_hidden=self.mlp_hidden, mlp_layers=self.mlp_layers,
+                         mp_steps=self.mp_steps, type_embedding=self.type_embedding,
+                         per_mode_types=self.per_mode_types, dt=dt)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys {sorted(unknown)}")
+        return cls(**data)
+
+
+@dataclass
+class TrainResult:
+    """Outcome of train()."""
+
+    model: LearnedModel
+    model_id: str
+    best_epoch: int
+    best_val_rollout_rmse: float
+    epochs_run: int
+    stopped_early: bool
+    log: list[dict[str, float]] = field(default_factory=list)
+    linear_baseline: LinearDynamics | None = None
+    train_ids: list[str] = field(default_factory=list)
+    val_ids: list[str] = field(default_factory=list)
+
+
+class _Tensors:
+    """Training windows as tensors on the training device."""
+
+    def __init__(self, w: Windows, box_particles: np.ndarray, device: str) -> None:
+        def t(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(x, dtype=torch.float32, device=device)
+
+        self.z_hist, self.box_hist, self.u, self.z_next = (
+            t(w.z_hist), t(w.box_hist), t(w.u), t(w.z_next))
+        self.bp = t(box_particles)  # [E, n_b, 2]
+        self.ep = torch.as_tensor(w.episode, dtype=torch.long, device=device)
+
+    def __len__(self) -> int:
+        return int(self.u.shape[0])
+
+
+def _loss(gns: GNS, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor,
+          z_next: torch.Tensor, bp: torch.Tensor, noise_scale: float,
+          generator: torch.Generator | None) -> torch.Tensor:
+    """MSE of the normalised acceleration label (optionally with random-walk noise)."""
+    if noise_scale > 0:
+        C = z_hist.shape[1] - 1
+        std = noise_scale * gns.vel_std / math.sqrt(C)  # [m, 2]
+        steps = torch.randn(z_hist[:, 1:].shape, generator=generator,
+                            device=z_hist.device) * std
+        noise = torch.cat([torch.zeros_like(z_hist[:, :1]), torch.cumsum(steps, dim=1)], 1)
+        z_noisy = z_hist + noise
+        target = z_next + noise[:, -1] - 2.0 * z_noisy[:, -1] + z_noisy[:, -2]
+    else:
+        z_noisy = z_hist
+        target = z_next - 2.0 * z_hist[:, -1] + z_hist[:, -2]
+    target = (target - gns.acc_mean) / gns.acc_std
+    pred = gns.normalised_acceleration(z_noisy, box_hist, u, bp)
+    return torch.mean((pred - target) ** 2)
+
+
+def _val_loss(gns: GNS, data: _Tensors, batch: int) -> float:
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for s in range(0, len(data), batch):
+            sl = slice(s, s + batch)
+            loss = _loss(gns, data.z_hist[sl], data.box_hist[sl], data.u[sl], data.z_next[sl],
+                         data.bp[data.ep[sl]], 0.0, None)
+            n = data.u[sl].shape[0]
+            total += float(loss) * n
+            count += n
+    return total / max(count, 1)
+
+
+def rollout_rmse(model: LearnedModel, episodes: Sequence[ReducedEpisode]) -> float:
+    """Mean over episodes and controlled frames of the subspace rollout RMSE (m)."""
+    C = model.history
+    preds = rollout_batch(model, episodes, C)
+    errs = [np.sqrt(np.mean(np.sum((p[C + 1:] - ep.z[C + 1:]) ** 2, -1), -1)).mean()
+            for p, ep in zip(preds, episodes)]
+    return float(np.mean(errs))
+
+
+def _default_box_index(reduced: Sequence[ReducedEpisode]) -> int:
+    """Training episode whose box (wall x extent) is the median one."""
+    widths = np.array([np.ptp(r.box_particles[:, 0]) for r in reduced])
+    return int(np.argsort(widths)[len(widths) // 2])
+
+
+def _write_log(path: Path, rows: list[dict[str, float]]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in LOG_FIELDS})
+
+
+def plot_training(rows: list[dict[str, float]], out_dir: Path) -> None:
+    """loss.png (train / val one-step loss) and rollout.png (val rollout RMSE) vs epoch."""
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(ep, [r["train_loss"] for r in rows], label="train (with noise)")
+    ax.plot(ep, [r["val_loss"] for r in rows], label="validation one-step")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE of normalised acceleration")
+    ax.legend()
+    ax.grid(True, lw=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "loss.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(ep, [1e3 * r["val_rollout_rmse"] for r in rows], marker=".")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("validation rollout RMSE, subspace (1e-3 m)")
+    ax.grid(True, lw=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "rollout.png", dpi=110)
+    plt.close(fig)
+
+
+def prepare(episodes: Sequence[Any], cfg: TrainConfig) -> dict[str, Any]:
+    """Split, fit PCA on the training episodes, reduce, window. Deterministic."""
+    eps = [as_episode(e, name=f"episode {i}") for i, e in enumerate(episodes)]
+    if len(eps) < 1:
+        raise ValueError("training needs at least one episode")
+    ids = [e.episode_id or f"ep{i:05d}" for i, e in enumerate(eps)]
+    for e, i in zip(eps, ids):
+        e.info["episode_id"] = i
+    if len(set(ids)) != len(ids):
+        raise ValueError("episode ids must be unique")
+    small = [i for e, i in zip(eps, ids) if e.walls.shape[0] < cfg.num_box_particles]
+    if small:
+        raise ValueError(f"episodes {small[:3]} have fewer wall particles than "
+                         f"num_box_particles={cfg.num_box_particles}")
+    train_idx, val_idx = split_episodes(ids, cfg.val_fraction, cfg.split_seed)
+    if not val_idx:  # a single episode: validate on it (stated in the metadata)
+        val_idx = list(train_idx)
+    dt = episode_frame_dt(eps)
+    pca = fit_pca([eps[i].positions for i in train_idx],
+                  num_modes=None if cfg.variance else cfg.num_modes, variance=cfg.variance)
+    red = [reduce_episode(e, pca, cfg.num_box_particles) for e in eps]
+    train_red = [red[i] for i in train_idx]
+    val_red = [red[i] for i in val_idx]
+    return {"episodes": eps, "ids": ids, "train_idx": train_idx, "val_idx": val_idx,
+            "dt": dt, "pca": pca, "train_red": train_red, "val_red": val_red,
+            "train_w": make_windows(train_red, cfg.history),
+            "val_w": make_windows(val_red, cfg.history)}
+
+
+def train(
+    episodes: Sequence[Any],
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    resume: bool = False,
+    dataset_info: dict[str, Any] | None = None,
+    command_line: str = "",
+    progress: bool = True,
+    max_epochs: int | None = None,
+) -> TrainResult:
+    """Train a LearnedModel and write the model directory.
+
+    Args:
+        episodes: EpisodeData-like objects (all with the same particle count).
+        cfg: training configuration.
+        out_dir: model directory (created).
+        resume: continue from out_dir/checkpoint.pt if it exists.
+        dataset_info: provenance stored in the metadata (manifest hash, directory, ...).
+        command_line: the command that started the training (stored in the metadata).
+        progress: show a tqdm progress bar.
+        max_epochs: stop after this many epochs in this call (for tests of resume).
+
+    Returns:
+        TrainResult with the best model (lowest validation rollout error) loaded.
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {cfg.device!r} selected but CUDA is not available")
+    torch.manual_seed(cfg.seed)
+    prep = prepare(episodes, cfg)
+    pca: PCABasis = prep["pca"]
+    train_red, val_red = prep["train_red"], prep["val_red"]
+    if cfg.max_val_episodes > 0:
+        val_roll = val_red[: cfg.max_val_episodes]
+    else:
+        val_roll = val_red
+    train_w, val_w = prep["train_w"], prep["val_w"]
+    stats = compute_stats(train_w, [r.box_particles for r in train_red], prep["dt"])
+    gcfg = cfg.gns_config(pca.num_modes, prep["dt"])
+    gns = GNS(gcfg, stats)
+    model = LearnedModel(gns, pca, train_red[_default_box_index(train_red)].box_particles)
+    model.to(cfg.device)
+    train_t = _Tensors(train_w, np.stack([r.box_particles for r in train_red]), cfg.device)
+    val_t = _Tensors(val_w, np.stack([r.box_particles for r in val_red]), cfg.device)
+    opt = torch.optim.Adam(gns.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gamma = (cfg.lr_final / cfg.lr) ** (1.0 / max(cfg.epochs, 1))
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
+    gen = torch.Generator(device=cfg.device)
+    gen.manual_seed(cfg.seed)
+    train_ids = [prep["ids"][i] for i in prep["train_idx"]]
+    val_ids = [prep["ids"][i] for i in prep["val_idx"]]
+    data_key = {"train_ids": train_ids, "val_ids": val_ids,
+                "num_train_windows": len(train_w), "pca_mean_sum": float(pca.mean.sum())}
+
+    start_epoch, step, best, best_epoch, bad = 0, 0, math.inf, -1, 0
+    rows: list[dict[str, float]] = []
+    elapsed0 = 0.0
+    ckpt_path = out / CHECKPOINT_FILE
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, map_location=cfg.device, weights_only=False)
+        if ckpt.get("data_key") != data_key:
+            raise ValueError(f"{ckpt_path}: checkpoint was made on other data or another "
+                             f"split; remove it or train into a new directory")
+        if ckpt.get("config") != cfg.to_dict():
+            changed = {k for k, v in cfg.to_dict().items() if ckpt["config"].get(k) != v}
+            if changed - {"epochs", "patience", "threads", "max_val_episodes", "eval_every"}:
+                raise ValueError(f"{ckpt_path}: config differs from the checkpoint in "
+                                 f"{sorted(changed)}")
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        gen.set_state(ckpt["generator"].cpu() if hasattr(ckpt["generator"], "cpu")
+                      else ckpt["generator"])
+        start_epoch, step = ckpt["epoch"], ckpt["step"]
+        best, best_epoch, bad = ckpt["best"], ckpt["best_epoch"], ckpt["bad"]
+        rows = ckpt["rows"]
+        elapsed0 = rows[-1]["elapsed_s"] if rows else 0.0
+        torch.set_rng_state(ckpt["torch_rng"])
+
+    meta_extra = {
+        "training": {"config": cfg.to_dict(), "train_episodes": train_ids,
+                     "val_episodes": val_ids,
+                     "val_is_train": prep["val_idx"] == prep["train_idx"],
+                     "num_train_windows": len(train_w), "num_val_windows": len(val_w)},
+        "dataset": dict(dataset_info or {}),
+        "command_line": command_line,
+    }
+    linear = LinearDynamics.fit(train_w, cfg.ridge)
+    linear.save(out / "linear_baseline.npz")
+    plot_cumulative_variance(pca, out / "pca_variance.png")
+
+    t0 = time.perf_counter()
+    n = len(train_t)
+    end_epoch = cfg.epochs if max_epochs is None else min(cfg.epochs, start_epoch + max_epochs)
+    stopped_early = False
+    bar = tqdm(range(start_epoch, end_epoch), disable=not progress, desc="train",
+               unit="epoch", initial=start_epoch, total=cfg.epochs)
+    epoch = start_epoch
+    for epoch in bar:
+        gns.train()
+        perm = torch.randperm(n, generator=gen, device=cfg.device)
+        losses = []
+        for s in range(0, n, cfg.batch_size):
+            idx = perm[s: s + cfg.batch_size]
+            loss = _loss(gns, train_t.z_hist[idx], train_t.box_hist[idx], train_t.u[idx],
+                         train_t.z_next[idx], train_t.bp[train_t.ep[idx]], cfg.noise_scale, gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(gns.parameters(), cfg.grad_clip)
+            opt.step()
+            losses.append(float(loss.detach()))
+            step += 1
+        lr = opt.param_groups[0]["lr"]
+        sched.step()
+        if (epoch + 1) % cfg.eval_every and epoch + 1 != end_epoch:
+            continue
+        gns.eval()
+        val_loss = _val_loss(gns, val_t, 4 * cfg.batch_size)
+        roll = rollout_rmse(model, val_roll)
+        if not math.isfinite(roll):
+            roll = math.inf
+        improved = roll < best
+        if improved:
+            best, best_epoch, bad = roll, epoch + 1, 0
+            meta_extra["training"].update({"best_epoch": best_epoch,
+                                           "best_val_rollout_rmse": best,
+                                           "best_val_loss": val_loss, "step": step})
+            save_model(model, out, meta_extra)
+        else:
+            bad += 1
+        row = {"epoch": epoch + 1, "step": step, "lr": lr,
+               "train_loss": float(np.mean(losses)), "val_loss": val_loss,
+               "val_rollout_rmse": roll, "best_val_rollout_rmse": best,
+               "elapsed_s": elapsed0 + time.perf_counter() - t0}
+        rows.append(row)
+        _write_log(out / LOG_FILE, rows)
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                    "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "step": step,
+                    "best": best, "best_epoch": best_epoch, "bad": bad, "rows": rows,
+                    "config": cfg.to_dict(), "data_key": data_key}, ckpt_path)
+        bar.set_postfix(loss=f"{row['train_loss']:.3g}", val=f"{val_loss:.3g}",
+                        rollout=f"{roll:.3g}")
+        if bad >= cfg.patience:
+            stopped_early = True
+            break
+    bar.close()
+    plot_training(rows, out)
+    if best_epoch < 0:  # never evaluated (e.g. resumed at the end): save the current one
+        save_model(model, out, meta_extra)
+    from gran_model.model_io import load_model
+
+    best_model = load_model(out, device=cfg.device)
+    (out / "train_summary.json").write_text(json.dumps({
+        "model_id": best_model.model_id, "best_epoch": best_epoch,
+        "best_val_rollout_rmse": best, "epochs_run": epoch + 1 - start_epoch,
+        "stopped_early": stopped_early, "train_episodes": len(train_ids),
+        "val_episodes": len(val_ids)}, indent=1))
+    epochs_done = int(rows[-1]["epoch"]) if rows else start_epoch
+    return TrainResult(best_model, best_model.model_id, best_epoch, best, epochs_done,
+                       stopped_early, rows, linear, train_ids, val_ids)

@@ -1,0 +1,90 @@
+"""Constitutive updates of the two sand models, as Taichi functions in principal space.
+
+Both models work on the principal logarithmic (Hencky) elastic strains e = (e1, e2, e3) of
+the trial elastic deformation gradient in plane strain: e1, e2 from the SVD of the in-plane
+2x2 elastic gradient, e3 = ln Fe_33 (the total F_33 stays 1, but plastic flow changes the
+elastic out-of-plane stretch). Stresses are Kirchhoff, isotropic linear in e:
+tau_i = 2 G dev(e)_i + K tr(e). Sign convention: tension positive; pressure
+p = -tr(tau)/3; equivalent shear stress tau_bar = |dev tau| / sqrt(2); mu = tau_bar / p.
+
+- `ngf_update`: dynamic nonlocal granular fluidity (Kamrin & Henann 2015, as implemented by
+  Haeri et al. 2022): t0 dg/dt = A^2 d^2 lap(g) - (mu_s - mu) g - b sqrt(rho_s d^2/p) mu g^2,
+  plastic shear rate gamma_p = mu g = g tau_bar / p, return map
+  tau_bar = tau_bar_tr p / (p + G dt g); disconnected (stress-free) when rho < rho_c or
+  p_tr <= 0, with g = gamma_dot / mu_2 there.
+  Time integration of g: the growth term (mu - mu_s) g > 0 is explicit (stability limit
+  dt <= t0 / |mu - mu_s|, checked in config.substep_plan), the decay term and the quadratic
+  term are implicit (unconditionally stable, positivity preserving), the Laplacian is the
+  grid value of the previous substep (limit dt <= dx^2 t0 / (4 A^2 d^2)). mu in the g
+  equation is the returned stress ratio of the previous substep, capped at mu_2 - 1e-3.
+- `dp_project`: Drucker-Prager return map of Klar et al. 2016 (cone tip for tr e >= 0),
+  with the 3D coefficient (3 lam + 2G) / (2G) since e has three components.
+"""
+
+
+import taichi as ti
+
+@ti.func
+def kirchhoff(e, K: ti.template(), G: ti.template()):
+    """Principal Kirchhoff stress [Pa] of principal Hencky strain e."""
+    ev = e[0] + e[1] + e[2]
+    dev = e - ev / 3.0
+    return 2.0 * G * dev + K * ev
+
+
+@ti.func
+def ngf_update(e, gamma_dot, g, mu_prev, lap_g, rho, dt: ti.template(), K: ti.template(),
+               G: ti.template(),
+               rho_c: ti.template(), rho_s: ti.template(), mu_s: ti.template(),
+               mu_2: ti.template(), b_coef: ti.template(), A2d2: ti.template(),
+               d: ti.template(), t0: ti.template(), g_min: ti.template()):
+    """One NGF update of a particle.
+
+    Args: e trial principal Hencky strain [-]; gamma_dot = sqrt(2)|D0| [1/s]; g fluidity
+    [1/s]; mu_prev previous stress ratio [-]; lap_g Laplacian of g [1/(s m^2)]; rho current
+    bulk density [kg/m^3]; the rest are material constants (see NGFMaterial).
+    Returns (e_new vec3, tau vec3 principal Kirchhoff [Pa], g_new [1/s], mu_new [-],
+    dense flag 1/0).
+    """
+    ev = e[0] + e[1] + e[2]
+    dev = e - ev / 3.0
+    p = -K * ev
+    tau_bar_tr = G * ti.sqrt(2.0 * dev.dot(dev))
+    e_new = ti.Vector([0.0, 0.0, 0.0])
+    tau = ti.Vector([0.0, 0.0, 0.0])
+    g_new = gamma_dot / mu_2
+    mu_new = 0.0
+    dense = 0
+    if rho >= rho_c and p > 0.0:
+        dense = 1
+        mu = ti.min(mu_prev, mu_2 - 1e-3)
+        rate = dt / t0
+        grow = ti.max(mu - mu_s, 0.0)
+        decay = ti.max(mu_s - mu, 0.0)
+        quad = b_coef * ti.sqrt(rho_s * d * d / p) * mu
+        num = g + rate * (A2d2 * lap_g + grow * g)
+        g_new = ti.max(num / (1.0 + rate * (decay + quad * g)), g_min)
+        tau_bar = tau_bar_tr * p / (p + G * dt * g_new)
+        scale = 1.0
+        if tau_bar_tr > 0.0:
+            scale = tau_bar / tau_bar_tr
+        dev_new = dev * scale
+        e_new = dev_new + ev / 3.0
+        tau = 2.0 * G * dev_new - p
+        mu_new = tau_bar / p
+    return e_new, tau, g_new, mu_new, dense
+
+
+@ti.func
+def dp_project(e, G: ti.template(), lam: ti.template(), alpha: ti.template()):
+    """Drucker-Prager projection of principal Hencky strain e (cohesionless cone)."""
+    ev = e[0] + e[1] + e[2]
+    e_new = ti.Vector([0.0, 0.0, 0.0])
+    if ev < 0.0:
+        dev = e - ev / 3.0
+        dn = ti.sqrt(dev.dot(dev))
+        dgam = dn + (3.0 * lam + 2.0 * G) / (2.0 * G) * ev * alpha
+        e_new = e
+        if dgam > 0.0:
+            e_new = e - dgam / ti.max(dn, 1e-20) * dev
+    return e_new

@@ -1,0 +1,521 @@
+"""2D MLS-MPM (Hu et al. 2018) of sand in a translating open-top box, batched over episodes.
+
+Pipeline of one substep (all episodes of the batch in one launch per stage):
+P2G (quadratic B-splines, APIC/MLS affine momentum, Kirchhoff stress force) -> grid update
+(body force g - a_box in the box frame, floor and side walls as static separating Coulomb
+boundaries) -> [NGF: 5-point Laplacian of the fluidity on the grid] -> G2P (velocity, affine
+matrix, advection, clamping to the box, constitutive update in principal Hencky strain).
+
+The simulation runs in the box frame (origin: bottom centre of the inner floor, axes of the
+world): the box only translates, so the frame is non-inertial without Coriolis or
+centrifugal terms and the walls are static. The box itself is integrated exactly in the
+world frame (float64): with the command a_k held over the frame,
+b_{k+1} = b_k + v_k T + a_k T^2 / 2, v_{k+1} = v_k + a_k T, T = frame_dt. (The learned model
+and DDP use the finite-difference b_{k+1} = 2 b_k - b_{k-1} + a_k T^2, which the exact
+trajectory satisfies up to (a_k - a_{k-1}) T^2 / 2 per frame; frame positions are reported
+from the exact integration.)
+
+Determinism: the grid transfers accumulate in 64-bit fixed point (integer atomics, scale
+2^30 per particle mass and m/s), so the result does not depend on the order of the atomic
+additions: same config + seed => bitwise identical frames on a given backend, for any
+number of CPU threads.
+
+Walls extend up to the top of the grid, `grid_margin` cells above `wall_height`; a particle
+that reaches it, ends further than one cell outside a wall or becomes NaN raises
+`SimulationError` naming the frame and the episode.
+"""
+
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from .config import ConfigError, SimConfig, elastic_moduli, substep_plan
+from .materials import dp_project, kirchhoff, ngf_update
+from .ti_backend import ensure_taichi
+
+FIXED_SCALE = float(2 ** 30)   # fixed-point scale of the grid accumulators
+
+
+class SimulationError(RuntimeError):
+    """The simulation became unstable (NaN, particle escaping the box or the grid)."""
+
+
+@dataclass
+class Frame:
+    """State of the batch at one frame (batch axis dropped when the simulator has batch=1).
+
+    positions: [n, 2] or [B, n, 2] particle positions in the box frame [m] (float64)
+    box_pos, box_vel, box_acc: [2] or [B, 2] box origin in the world frame [m], its velocity
+      [m/s], and the acceleration applied from the previous frame to this one [m/s^2]
+    velocities: [n, 2] or [B, n, 2] particle velocities relative to the box [m/s]
+    stress: None, or [n, 3] / [B, n, 3] Cauchy stress (s_xx, s_yy, s_xy) [Pa], tension > 0
+    """
+
+    step: int
+    time: float
+    positions: np.ndarray
+    box_pos: np.ndarray
+    box_vel: np.ndarray
+    box_acc: np.ndarray
+    velocities: np.ndarray
+    stress: np.ndarray | None = None
+
+
+def block_positions(cfg: SimConfig, seed: int, box_width: float | None = None) -> np.ndarray:
+    """Spawned rectangular block: jittered lattice of exactly n particles, box frame [n, 2].
+
+    Rows of nx = round(block_width / s) particles (s = sqrt(area / n)) fill the block from
+    the floor up; a last partial row is spread evenly over the width. Each particle is
+    jittered uniformly by +-jitter/2 of its cell (seeded numpy Generator).
+    """
+    sc = cfg.scene
+    width = sc.box_width if box_width is None else box_width
+    n = sc.n_particles
+    s = sc.particle_spacing
+    nx = max(1, int(round(sc.block_width / s)))
+    full, rem = divmod(n, nx)
+    rows = full + (1 if rem else 0)
+    sy = sc.block_height / rows
+    pts = np.empty((n, 2))
+    cell = np.empty((n, 2))
+    k = 0
+    for r in range(rows):
+        m = nx if r < full else rem
+        sx = sc.block_width / m
+        pts[k:k + m, 0] = (np.arange(m) + 0.5) * sx
+        pts[k:k + m, 1] = (r + 0.5) * sy
+        cell[k:k + m] = (sx, sy)
+        k += m
+    rng = np.random.default_rng(seed)
+    pts += (rng.random((n, 2)) - 0.5) * sc.jitter * cell
+    if sc.block_align == "center":
+        x0 = -0.5 * sc.block_width
+    elif sc.block_align == "left":
+        x0 = -0.5 * width
+    else:
+        x0 = 0.5 * width - sc.block_width
+    pts[:, 0] += x0
+    return pts
+
+
+def wall_points(cfg: SimConfig, box_width: float | None = None) -> np.ndarray:
+    """Rigid box particles in the box frame [n_floor + 2 n_wall, 2] (floor, left, right).
+
+    The count does not depend on the width: floor points span the inner width evenly,
+    wall points span 0..wall_height evenly above the floor corners.
+    """
+    sc = cfg.scene
+    w = sc.box_width if box_width is None else box_width
+    floor = np.stack([np.linspace(-w / 2, w / 2, sc.n_floor_points),
+                      np.zeros(sc.n_floor_points)], axis=1)
+    ys = np.linspace(0.0, sc.wall_height, sc.n_wall_points + 1)[1:]
+    left = np.stack([np.full_like(ys, -w / 2), ys], axis=1)
+    right = np.stack([np.full_like(ys, w / 2), ys], axis=1)
+    return np.concatenate([floor, left, right], axis=0)
+
+
+@ti.func
+def _collide(v, n, mu: ti.template()):
+    """Separating Coulomb contact with a static wall of inward normal n."""
+    vn = v.dot(n)
+    out = v
+    if vn < 0.0:
+        vt = v - vn * n
+        vtn = vt.norm()
+        scale = 0.0
+        if vtn > 1e-12:
+            scale = ti.max(vtn + mu * vn, 0.0) / vtn
+        out = vt * scale
+    return out
+
+
+@ti.data_oriented
+class Simulator:
+    """Batched 2D MLS-MPM simulator of sand in a translating open-top box.
+
+    Args:
+      cfg: SimConfig (material "ngf" or "dp").
+      arch: taichi backend, "cpu" (default) or "cuda"/"gpu"/...; initialised once per
+        process by `ensure_taichi`.
+      batch: number B of independent episodes advanced together (same particle count).
+      widths: [B] inner box widths [m] (default: cfg.scene.box_width for all).
+
+    The boundary to the outside is numpy: `reset(seed)` and `step(accel_x)` return `Frame`.
+    """
+
+    def __init__(self, cfg: SimConfig, arch: str | None = None, batch: int = 1,
+                 widths: Sequence[float] | None = None, with_stress: bool = False) -> None:
+        if not isinstance(cfg, SimConfig):
+            raise TypeError(f"cfg must be a SimConfig, got {type(cfg).__name__}")
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch = {batch!r} is not allowed: must be an integer >= 1")
+        self.cfg = cfg
+        self.batch = batch
+        self.with_stress = with_stress
+        ensure_taichi(arch or cfg.solver.arch)
+        sc = cfg.scene
+        if widths is None:
+            widths = [sc.box_width] * batch
+        widths = np.asarray(widths, dtype=np.float64).reshape(-1)
+        if widths.shape[0] != batch:
+            raise ValueError(f"widths has {widths.shape[0]} entries, batch is {batch}")
+        if np.any(widths < sc.block_width) or not np.all(np.isfinite(widths)):
+            raise ConfigError(f"box widths {widths.tolist()} must be finite and >= "
+                              f"block_width = {sc.block_width} m")
+        self.widths = widths
+        plan = substep_plan(cfg)
+        self.plan = plan
+        self.n = sc.n_particles
+        self.dx = sc.dx
+        self.inv_dx = 1.0 / self.dx
+        self.dt = plan.dt
+        self.substeps = plan.substeps
+        m = cfg.solver.grid_margin
+        w_max = float(widths.max())
+        self.nx = int(math.ceil(w_max / self.dx)) + 2 * m + 1
+        self.ny = int(math.ceil(sc.wall_height / self.dx)) + 2 * m + 1
+        # box frame -> grid coordinates: X = x + origin
+        self.origin = np.array([0.5 * w_max + m * self.dx, m * self.dx])
+        self.floor_y = float(m * self.dx)
+        self.ceiling_y = float((self.ny - 1 - m) * self.dx)   # top of the walls on the grid
+        self.rho0 = cfg.rho0
+        self.vol0 = sc.particle_volume
+        self.mu_w = float(sc.wall_friction)
+        self.gravity = float(sc.gravity)
+        self.stress_coef = self.dt * 4.0 * self.inv_dx ** 2 / self.rho0
+        self.is_ngf = cfg.material == "ngf"
+        mat = cfg.ngf if self.is_ngf else cfg.dp
+        self.K, self.G, self.lam = elastic_moduli(mat.E, mat.nu)
+        self.c_p = mat.wave_speed
+        if self.is_ngf:
+            ng = cfg.ngf
+            self.rho_c, self.rho_s = ng.rho_c, ng.rho_s
+            self.mu_s, self.mu_2, self.b_coef = ng.mu_s, ng.mu_2, ng.b
+            self.A2d2 = (ng.A * ng.d) ** 2
+            self.d_grain, self.t0, self.g_min = ng.d, ng.t0, ng.g_min
+        else:
+            self.alpha = cfg.dp.alpha
+            self.vol_corr = cfg.dp.volume_correction
+        self._allocate()
+        lo = self.origin[0] - 0.5 * widths
+        hi = self.origin[0] + 0.5 * widths
+        self.wall_lo.from_numpy(lo.astype(np.float32))
+        self.wall_hi.from_numpy(hi.astype(np.float32))
+        self.frame_index = -1
+        self.time = 0.0
+        self.box_pos = np.zeros((batch, 2))
+        self.box_vel = np.zeros((batch, 2))
+        self.box_acc = np.zeros((batch, 2))
+
+    # ------------------------------------------------------------------ fields
+    def _allocate(self) -> None:
+        B, n, nx, ny = self.batch, self.n, self.nx, self.ny
+        f32, i64 = ti.f32, ti.i64
+        self.x = ti.Vector.field(2, f32, shape=(B, n))       # grid coordinates [m]
+        self.v = ti.Vector.field(2, f32, shape=(B, n))       # velocity in box frame [m/s]
+        self.C = ti.Matrix.field(2, 2, f32, shape=(B, n))    # affine velocity [1/s]
+        self.Fe = ti.Matrix.field(2, 2, f32, shape=(B, n))   # in-plane elastic gradient
+        self.fe33 = ti.field(f32, shape=(B, n))              # out-of-plane elastic stretch
+        self.J = ti.field(f32, shape=(B, n))                 # total volume ratio
+        self.tau = ti.Matrix.field(2, 2, f32, shape=(B, n))  # in-plane Kirchhoff [Pa]
+        self.aux = ti.field(f32, shape=(B, n))   # NGF: fluidity g [1/s]; DP: log-volume corr.
+        self.mu = ti.field(f32, shape=(B, n))    # NGF: stress ratio; DP: unused
+        self.dense = ti.field(ti.i32, shape=(B, n))
+        self.gm = ti.field(i64, shape=(B, nx, ny))           # fixed-point mass (particles)
+        self.gp = ti.Vector.field(2, i64, shape=(B, nx, ny))  # fixed-point momentum / m_p
+        self.gv = ti.Vector.field(2, f32, shape=(B, nx, ny))  # grid velocity [m/s]
+        if self.is_ngf:
+            self.gmd = ti.field(i64, shape=(B, nx, ny))      # mass of dense particles
+            self.ggm = ti.field(i64, shape=(B, nx, ny))      # fluidity * dense mass
+            self.gg = ti.field(f32, shape=(B, nx, ny))       # grid fluidity (-1: empty)
+            self.glap = ti.field(f32, shape=(B, nx, ny))     # Laplacian of g
+        self.body = ti.Vector.field(2, f32, shape=B)          # g - a_box [m/s^2]
+        self.wall_lo = ti.field(f32, shape=B)                 # grid x of the left wall [m]
+        self.wall_hi = ti.field(f32, shape=B)                 # grid x of the right wall [m]
+        self.escaped = ti.field(ti.i32, shape=B)              # particles escaping this frame
+
+    # ------------------------------------------------------------------ kernels
+    @ti.kernel
+    def _p2g(self):
+        for b, p in self.x:
+            X = self.x[b, p] * self.inv_dx
+            base = ti.cast(X - 0.5, ti.i32)
+            fx = X - ti.cast(base, ti.f32)
+            w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+            affine = self.C[b, p] - self.stress_coef * self.tau[b, p]
+            vp = self.v[b, p]
+            gval = 0.0
+            is_dense = 0
+            if ti.static(self.is_ngf):
+                gval = self.aux[b, p]
+                is_dense = self.dense[b, p]
+            for i, j in ti.static(ti.ndrange(3, 3)):
+                dpos = (ti.Vector([i, j], ti.f32) - fx) * self.dx
+                weight = w[i][0] * w[j][1]
+                mom = weight * (vp + affine @ dpos)
+                I0, I1 = base[0] + i, base[1] + j
+                wi = ti.cast(ti.round(weight * FIXED_SCALE), ti.i64)
+                self.gm[b, I0, I1] += wi
+                self.gp[b, I0, I1] += ti.cast(ti.round(mom * FIXED_SCALE), ti.i64)
+                if ti.static(self.is_ngf):
+                    if is_dense:
+                        self.gmd[b, I0, I1] += wi
+                        self.ggm[b, I0, I1] += ti.cast(ti.round(weight * gval * FIXED_SCALE),
+                                                       ti.i64)
+
+    @ti.kernel
+    def _grid(self):
+        for b, i, j in self.gm:
+            mi = self.gm[b, i, j]
+            v = ti.Vector([0.0, 0.0])
+            if mi > 0:
+                v = ti.cast(ti.cast(self.gp[b, i, j], ti.f64) / ti.cast(mi, ti.f64), ti.f32)
+                v += self.dt * self.body[b]
+                X = i * self.dx
+                Y = j * self.dx
+                if Y <= self.floor_y + 1e-4 * self.dx:
+                    v = _collide(v, ti.Vector([0.0, 1.0]), self.mu_w)
+                if X <= self.wall_lo[b]:
+                    v = _collide(v, ti.Vector([1.0, 0.0]), self.mu_w)
+                if X >= self.wall_hi[b]:
+                    v = _collide(v, ti.Vector([-1.0, 0.0]), self.mu_w)
+            self.gv[b, i, j] = v
+            self.gm[b, i, j] = 0
+            self.gp[b, i, j] = ti.Vector([0, 0], ti.i64)
+            if ti.static(self.is_ngf):
+                md = self.gmd[b, i, j]
+                gval = -1.0
+                if md > 0:
+                    gval = ti.cast(ti.cast(self.ggm[b, i, j], ti.f64)
+                                   / ti.cast(md, ti.f64), ti.f32)
+                self.gg[b, i, j] = gval
+                self.gmd[b, i, j] = 0
+                self.ggm[b, i, j] = 0
+
+    @ti.kernel
+    def _laplacian(self):
+        for b, i, j in self.gg:
+            c = self.gg[b, i, j]
+            lap = 0.0
+            if c >= 0.0:
+                s = 0.0
+                for k in ti.static(range(4)):
+                    ii = i + ti.static((1, -1, 0, 0)[k])
+                    jj = j + ti.static((0, 0, 1, -1)[k])
+                    nb = c
+                    if 0 <= ii < self.nx and 0 <= jj < self.ny:
+                        t = self.gg[b, ii, jj]
+                        if t >= 0.0:
+                            nb = t
+                    s += nb
+                lap = (s - 4.0 * c) * self.inv_dx ** 2
+            self.glap[b, i, j] = lap
+
+    @ti.kernel
+    def _g2p(self):
+        for b, p in self.x:
+            X = self.x[b, p] * self.inv_dx
+            base = ti.cast(X - 0.5, ti.i32)
+            fx = X - ti.cast(base, ti.f32)
+            w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+            new_v = ti.Vector([0.0, 0.0])
+            new_C = ti.Matrix([[0.0, 0.0], [0.0, 0.0]])
+            lap_g = 0.0
+            for i, j in ti.static(ti.ndrange(3, 3)):
+                dpos = ti.Vector([i, j], ti.f32) - fx
+                weight = w[i][0] * w[j][1]
+                gv = self.gv[b, base[0] + i, base[1] + j]
+                new_v += weight * gv
+                new_C += (4.0 * self.inv_dx * weight) * gv.outer_product(dpos)
+                if ti.static(self.is_ngf):
+                    lap_g += weight * self.glap[b, base[0] + i, base[1] + j]
+            self.v[b, p] = new_v
+            self.C[b, p] = new_C
+            # ---- advection and clamping to the box
+            xn = self.x[b, p] + self.dt * new_v
+            lo = self.wall_lo[b] + 1e-4 * self.dx
+            hi = self.wall_hi[b] - 1e-4 * self.dx
+            fl = self.floor_y + 1e-4 * self.dx
+            out = ((xn[0] < lo - self.dx) | (xn[0] > hi + self.dx) | (xn[1] < fl - self.dx)
+                   | (xn[1] > self.ceiling_y))
+            if out:
+                self.escaped[b] += 1
+            xn[0] = ti.min(ti.max(xn[0], lo), hi)
+            xn[1] = ti.min(ti.max(xn[1], fl), self.ceiling_y)
+            self.x[b, p] = xn
+            # ---- constitutive update (plane strain, principal Hencky strain)
+            dF = ti.Matrix.identity(ti.f32, 2) + self.dt * new_C
+            Fe = dF @ self.Fe[b, p]
+            J = self.J[b, p] * dF.determinant()
+            self.J[b, p] = J
+            U, sig, V = ti.svd(Fe)
+            e = ti.Vector([ti.log(ti.max(sig[0, 0], 1e-3)), ti.log(ti.max(sig[1, 1], 1e-3)),
+                           ti.log(self.fe33[b, p])])
+            e_new = e
+            tau = ti.Vector([0.0, 0.0, 0.0])
+            if ti.static(self.is_ngf):
+                D = 0.5 * (new_C + new_C.transpose())
+                tr3 = (D[0, 0] + D[1, 1]) / 3.0
+                d0 = ((D[0, 0] - tr3) ** 2 + (D[1, 1] - tr3) ** 2 + tr3 ** 2
+                      + 2.0 * D[0, 1] ** 2)
+                gamma_dot = ti.sqrt(2.0 * d0)
+                rho = self.rho0 / J
+                lap_use = lap_g
+                if self.dense[b, p] == 0:
+                    lap_use = 0.0
+                e_new, tau, g_new, mu_new, dense = ngf_update(
+                    e, gamma_dot, self.aux[b, p], self.mu[b, p], lap_use, rho, self.dt,
+                    self.K, self.G, self.rho_c, self.rho_s, self.mu_s, self.mu_2,
+                    self.b_coef, self.A2d2, self.d_grain, self.t0, self.g_min)
+                self.aux[b, p] = g_new
+                self.mu[b, p] = mu_new
+                self.dense[b, p] = dense
+            else:
+                vc = self.aux[b, p]
+                e_in = e
+                if ti.static(self.vol_corr):
+                    e_in = e + vc / 3.0
+                e_new = dp_project(e_in, self.G, self.lam, self.alpha)
+                if ti.static(self.vol_corr):
+                    self.aux[b, p] = vc + (e[0] + e[1] + e[2]) - (e_new[0] + e_new[1]
+                                                                  + e_new[2])
+                tau = kirchhoff(e_new, self.K, self.G)
+            S = ti.Matrix([[ti.exp(e_new[0]), 0.0], [0.0, ti.exp(e_new[1])]])
+            self.Fe[b, p] = U @ S @ V.transpose()
+            self.fe33[b, p] = ti.exp(e_new[2])
+            T = ti.Matrix([[tau[0], 0.0], [0.0, tau[1]]])
+            self.tau[b, p] = U @ T @ U.transpose()
+
+    @ti.kernel
+    def _init_state(self, g0: ti.f32):
+        for b, p in self.x:
+            self.v[b, p] = ti.Vector([0.0, 0.0])
+            self.C[b, p] = ti.Matrix([[0.0, 0.0], [0.0, 0.0]])
+            self.Fe[b, p] = ti.Matrix.identity(ti.f32, 2)
+            self.tau[b, p] = ti.Matrix([[0.0, 0.0], [0.0, 0.0]])
+            self.fe33[b, p] = 1.0
+            self.J[b, p] = 1.0
+            self.aux[b, p] = g0
+            self.mu[b, p] = 0.0
+            self.dense[b, p] = 0
+
+    # ------------------------------------------------------------------ python API
+    def reset(self, seed: int | Sequence[int] = 0, positions: np.ndarray | None = None) -> Frame:
+        """Spawn the block(s) at rest and return frame 0.
+
+        seed: int (the same seed for every episode) or [B] ints (one per episode).
+        positions: optional initial positions in the box frame [n, 2] or [B, n, 2] [m]
+          replacing the spawned block (each particle keeps the volume block_area / n).
+        """
+        B, n = self.batch, self.n
+        if positions is None:
+            seeds = [int(seed)] * B if np.isscalar(seed) else [int(s) for s in seed]
+            if len(seeds) != B:
+                raise ValueError(f"got {len(seeds)} seeds for batch {B}")
+            pos = np.stack([block_positions(self.cfg, s, w)
+                            for s, w in zip(seeds, self.widths)])
+        else:
+            pos = np.asarray(positions, dtype=np.float64)
+            if pos.ndim == 2:
+                pos = np.broadcast_to(pos, (B,) + pos.shape)
+            if pos.shape != (B, n, 2):
+                raise ValueError(f"positions must have shape [{n}, 2] or [{B}, {n}, 2], got "
+                                 f"{pos.shape}")
+            half = 0.5 * self.widths[:, None]
+            if (np.any(pos[..., 0] < -half) or np.any(pos[..., 0] > half)
+                    or np.any(pos[..., 1] < 0.0)
+                    or np.any(pos[..., 1] > self.ceiling_y - self.floor_y)):
+                raise ValueError("initial positions must lie inside the box")
+        self.x.from_numpy((pos + self.origin).astype(np.float32))
+        self._init_state(float(self.cfg.ngf.g_init) if self.is_ngf else 0.0)
+        self.frame_index = 0
+        self.time = 0.0
+        start = np.asarray(self.cfg.scene.box_start, dtype=np.float64)
+        self.box_pos = np.tile(start, (B, 1))
+        self.box_vel = np.zeros((B, 2))
+        self.box_acc = np.zeros((B, 2))
+        return self._frame()
+
+    def step(self, accel_x: float | Sequence[float] | np.ndarray = 0.0) -> Frame:
+        """Advance every episode by one frame with box x acceleration accel_x [m/s^2].
+
+        accel_x: scalar (all episodes) or [B]; held constant over the frame.
+        Raises SimulationError (naming frame and episode) on NaN or escaping particles.
+        """
+        if self.frame_index < 0:
+            raise RuntimeError("call reset(seed) before step()")
+        a = np.broadcast_to(np.asarray(accel_x, dtype=np.float64), (self.batch,)).copy()
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"accel_x must be finite, got {a.tolist()}")
+        body = np.stack([-a, np.full(self.batch, -self.gravity)], axis=1)
+        self.body.from_numpy(body.astype(np.float32))
+        self.escaped.fill(0)
+        for _ in range(self.substeps):
+            self._p2g()
+            self._grid()
+            if self.is_ngf:
+                self._laplacian()
+            self._g2p()
+        T = self.cfg.solver.frame_dt
+        acc = np.stack([a, np.zeros(self.batch)], axis=1)
+        self.box_pos = self.box_pos + self.box_vel * T + 0.5 * acc * T * T
+        self.box_vel = self.box_vel + acc * T
+        self.box_acc = acc
+        self.frame_index += 1
+        self.time = self.frame_index * T
+        frame = self._frame()
+        self._check(frame)
+        return frame
+
+    def _check(self, frame: Frame) -> None:
+        esc = self.escaped.to_numpy()
+        pos = frame.positions.reshape(self.batch, self.n, 2)
+        vel = frame.velocities.reshape(self.batch, self.n, 2)
+        bad = ~np.isfinite(pos).all(axis=(1, 2)) | ~np.isfinite(vel).all(axis=(1, 2))
+        for b in range(self.batch):
+            if bad[b]:
+                raise SimulationError(f"NaN in episode {b} at frame {self.frame_index}")
+            if esc[b] > 0:
+                raise SimulationError(
+                    f"{esc[b]} particle(s) of episode {b} left the box or reached the grid "
+                    f"top at frame {self.frame_index}")
+        vmax = float(np.sqrt((vel ** 2).sum(-1)).max())
+        if (self.c_p + vmax) * self.dt > self.dx:
+            raise SimulationError(
+                f"particle speed {vmax:.2f} m/s at frame {self.frame_index} breaks the CFL "
+                f"condition (c_p + v) dt <= dx; raise solver.velocity_margin")
+
+    def _frame(self) -> Frame:
+        pos = self.x.to_numpy().astype(np.float64) - self.origin
+        vel = self.v.to_numpy().astype(np.float64)
+        stress = self.stress() if self.with_stress else None
+        one = self.batch == 1
+        return Frame(step=self.frame_index, time=self.time,
+                     positions=pos[0] if one else pos,
+                     box_pos=self.box_pos[0].copy() if one else self.box_pos.copy(),
+                     box_vel=self.box_vel[0].copy() if one else self.box_vel.copy(),
+                     box_acc=self.box_acc[0].copy() if one else self.box_acc.copy(),
+                     velocities=vel[0] if one else vel,
+                     stress=None if stress is None else (stress[0] if one else stress))
+
+    def stress(self) -> np.ndarray:
+        """Cauchy stress per particle [B, n, 3] = (s_xx, s_yy, s_xy) [Pa], tension > 0."""
+        tau = self.tau.to_numpy().astype(np.float64)
+        Fe = self.Fe.to_numpy().astype(np.float64)
+        Je = np.linalg.det(Fe) * self.fe33.to_numpy().astype(np.float64)
+        sig = tau / Je[..., None, None]
+        return np.stack([sig[..., 0, 0], sig[..., 1, 1], sig[..., 0, 1]], axis=-1)
+
+    def fluidity(self) -> np.ndarray:
+        """NGF fluidity per particle [B, n] [1/s] (DP: raises)."""
+        if not self.is_ngf:
+            raise RuntimeError("fluidity is defined for the NGF material only")
+        return self.aux.to_numpy().astype(np.float64)
+
+    def wall_particles(self, episode: int = 0) -> np.ndarray:
+        """Rigid box particles of an episode in the box frame [n_b, 2] [m]."""
+        return wall_points(self.cfg, float(self.widths[episode]))
