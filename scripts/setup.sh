@@ -33,13 +33,15 @@ if [[ ! -x "$VENV/bin/python" ]]; then
   if [[ $SYSTEM_ROS == 1 ]]; then "$PY_BIN" -m venv --system-site-packages "$VENV"; else "$PY_BIN" -m venv "$VENV"; fi
 fi
 ver=$("$VENV/bin/python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
-[[ "$ver" == 3.11 ]] || { echo "setup: .venv has Python $ver, 3.11 is required (delete .venv)" >&2; exit 1; }
+# The PyPI ROS wheels are cp311 only; a system ROS brings its own Python (3.12 on Noble).
+if [[ $SYSTEM_ROS == 0 && "$ver" != 3.11 ]]; then
+  echo "setup: .venv has Python $ver, 3.11 is required for the ROS 2 wheels (delete .venv)" >&2
+  exit 1
+fi
 
 if [[ $SYSTEM_ROS == 1 ]]; then
   LOCK="$ROOT/requirements/lock-noros.txt"
-  grep -v -E '^(ros-|ros_|rosidl|rclpy|rcl|rmw|ament|action-msgs|builtin|std-msgs|sensor-msgs|#)' \
-    "$ROOT/requirements/lock.txt" > "$LOCK.tmp" || true
-  mv "$LOCK.tmp" "$LOCK"
+  "$VENV/bin/python" "$ROOT/scripts/noros_requirements.py" "$ROOT/requirements" > "$LOCK"
 else
   LOCK="$ROOT/requirements/lock.txt"
 fi
@@ -93,7 +95,8 @@ if [[ $force == 1 || "$(cat "$WS/.gran_build_hash" 2>/dev/null)" != "$src_hash" 
     export CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
     export PATH="$VENV/bin:$PATH"
     cd "$ROOT"
-    "$VENV/bin/colcon" --log-base "$WS/log" build --base-paths src \
+    COLCON="$VENV/bin/colcon"; [[ -x "$COLCON" ]] || COLCON=colcon
+    "$COLCON" --log-base "$WS/log" build --base-paths src \
       --build-base "$WS/build" --install-base "$WS/install" --symlink-install \
       --event-handlers console_cohesion- summary+ status- \
       --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF

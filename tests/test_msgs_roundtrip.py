@@ -11,13 +11,12 @@ from rosutil import ros_context, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 
-from rclpy.action import ActionClient, ActionServer  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-
 from gran_msgs.action import PlanToTarget  # noqa: E402
 from gran_msgs.msg import BoxCommand, BoxState, EpisodeInfo, Plan, SubspaceState  # noqa: E402
 from gran_msgs.srv import ResetSim  # noqa: E402
+from rclpy.action import ActionClient, ActionServer  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 _counter = itertools.count(1)
 

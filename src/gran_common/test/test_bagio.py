@@ -4,15 +4,20 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
 
 from gran_common import topics
-from gran_common.bagio import (BagError, EpisodeData, is_complete, read_episode, read_messages,
-                               write_episode)
+from gran_common.bagio import (
+    BagError,
+    EpisodeData,
+    is_complete,
+    read_episode,
+    read_messages,
+    write_episode,
+)
 
 
 def _episode(F=9, n=40, seed=0):

@@ -24,7 +24,7 @@ if the state is unusable. ``Command.source`` says which policy produced the comm
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -34,7 +34,7 @@ from gran_ddp.stacked_state import StackedLayout
 __all__ = ["Command", "ExecutionMode", "PlanExecutor", "StoredPlan"]
 
 
-class ExecutionMode(str, Enum):
+class ExecutionMode(StrEnum):
     OPEN_LOOP = "open_loop"
     FEEDBACK = "feedback"
     MPC = "mpc"
@@ -114,7 +114,8 @@ class PlanExecutor:
         self.m = int(control_dim)
         self.u_lower = np.broadcast_to(np.asarray(u_lower, dtype=np.float64), (self.m,)).copy()
         self.u_upper = np.broadcast_to(np.asarray(u_upper, dtype=np.float64), (self.m,)).copy()
-        if np.any(self.u_lower > self.u_upper) or np.any(np.isnan(self.u_lower + self.u_upper)):
+        bad = np.isnan(self.u_lower) | np.isnan(self.u_upper) | (self.u_lower > self.u_upper)
+        if np.any(bad):
             raise ValueError(f"need u_lower <= u_upper, got {self.u_lower}, {self.u_upper}")
         if dt <= 0 or brake_time <= 0:
             raise ValueError(f"dt and brake_time must be > 0, got {dt}, {brake_time}")

@@ -47,6 +47,9 @@ class ReducedModel(Protocol):
 
 
 def _infer_dtype(model: Any) -> torch.dtype:
+    dtype = getattr(model, "dtype", None)
+    if isinstance(dtype, torch.dtype):
+        return dtype
     params = getattr(model, "parameters", None)
     if callable(params):
         try:
@@ -60,10 +63,13 @@ def _infer_dtype(model: Any) -> torch.dtype:
 class GranularSystem:
     """Dynamics object for :func:`gran_ddp.ilqr.solve` (state_dim n, control_dim 1).
 
-    ``dtype`` is the torch dtype the model is evaluated in (default: that of the model's
-    parameters, else float64); the numpy interface is always float64. ``jacobian_method``:
+    ``dtype`` is the torch dtype the model is evaluated in (default: ``model.dtype``, else
+    that of its parameters, else float64) and ``device`` its device (default:
+    ``model.device``, else the CPU); the numpy interface is always float64. ``jacobian_method``:
     ``"vmap"`` (jacrev + vmap), ``"loop"`` (2m reverse passes through one batched forward;
-    for models that vmap cannot trace) or ``"auto"`` (vmap, falling back to loop).
+    also for models that vmap cannot trace) or ``"auto"`` (loop on the CPU, where it was
+    3.6x faster for gran_model's GNS over a 90-step horizon; elsewhere vmap, falling back to
+    loop if vmap cannot trace the model).
     """
 
     control_dim = 1
@@ -73,7 +79,7 @@ class GranularSystem:
         model: ReducedModel,
         *,
         dtype: torch.dtype | None = None,
-        device: str | torch.device = "cpu",
+        device: str | torch.device | None = None,
         jacobian_method: str = "auto",
     ) -> None:
         for attr in ("history", "num_modes", "dt", "predict_reduced"):
@@ -90,6 +96,9 @@ class GranularSystem:
             raise ValueError(f"model.dt must be > 0, got {model.dt}")
         self.state_dim = self.layout.n
         self.dtype = dtype or _infer_dtype(model)
+        if device is None:
+            device = getattr(model, "device", None)
+            device = device if isinstance(device, (str, torch.device)) else "cpu"
         self.device = torch.device(device)
         self.jacobian_method = jacobian_method
         self._A_const, self._B_const = self._constant_blocks()
@@ -152,6 +161,10 @@ class GranularSystem:
             out = self.step_torch(self._tensor(X), self._tensor(U))
         return out.cpu().numpy().astype(np.float64)
 
+    def f_batch(self, X: np.ndarray, U: np.ndarray, k: int = 0) -> np.ndarray:
+        """Batched transition for the line search: [B, n], [B, 1] -> [B, n]."""
+        return self.step(X, U)
+
     def f(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
         """One transition: ``x`` [n], ``u`` [1] -> [n] (time-invariant, k unused)."""
         return self.step(np.asarray(x)[None], np.asarray(u).reshape(1, 1))[0]
@@ -171,6 +184,8 @@ class GranularSystem:
         X, U = self._check(X, U)
         Xt, ut = self._tensor(X), self._tensor(U[:, 0])
         method = self.jacobian_method
+        if method == "auto" and self.device.type == "cpu":
+            method = "loop"  # measured faster on the CPU (4.7 s vs 16.9 s, GNS, N = 90)
         if method in ("auto", "vmap"):
             try:
                 return self._model_jacobians_vmap(Xt, ut)

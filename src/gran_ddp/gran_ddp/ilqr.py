@@ -47,6 +47,9 @@ delta/delta_0)``, ``mu = mu delta`` if that is above ``mu_min``, else 0.
 Line search: ``alpha = 1, 1/2, 1/4, ...`` (``ILQROptions.alphas``). The step is accepted when
 the actual reduction is at least ``armijo`` times the expected reduction
 ``-(alpha dV_1 + alpha^2 dV_2)`` with ``dV_1 = sum k' Q_u`` and ``dV_2 = sum 0.5 k' Q_uu k``.
+The first (largest) accepted alpha is taken. With ``line_search_batch = b > 1`` and dynamics
+that provide ``f_batch(X [B, n], U [B, m], k) -> [B, n]``, b step sizes are rolled out
+together in one batched rollout (same choice of alpha; fewer sequential model calls).
 
 Termination (``ILQRResult.termination``), checked after each backward pass, in this order:
 
@@ -64,6 +67,16 @@ pass about that nominal succeeded (``regularisation_limit`` raised in the backwa
 then ``k`` and ``K`` are zero. ``iterations`` counts completed line searches (accepted or
 not); the final, certifying backward pass is not counted, so a linear-quadratic problem
 converges with ``iterations == 1``.
+
+MPC re-plans (real-time iteration). Two options trade exactness for one Jacobian
+evaluation each (the dominant cost with a learned model): ``solve(..., jacobians0=(A, B))``
+uses the given Jacobians (e.g. the previous plan's, shifted with :func:`shift_jacobians`) for
+the first backward pass instead of evaluating them at the warm start (the line search still
+demands an actual decrease of the true cost), and ``ILQROptions.exact_final_gains=False``
+stops on ``cost_change``, ``cancelled`` or ``max_iterations`` without the certifying backward
+pass: ``k`` and ``K`` then come from the last backward pass, about the nominal before the
+last accepted step. ``ILQRResult.A``, ``ILQRResult.B`` hold the Jacobians of the last
+evaluation (about the returned nominal when ``ILQRResult.gains_at_nominal``).
 
 Penalty on control changes: ``0.5 (u_k - u_{k-1})' W (u_k - u_{k-1})`` for k = 0..N-1 with
 ``u_{-1} = ILQROptions.u_prev``. It is implemented exactly by augmenting the state with the
@@ -95,6 +108,7 @@ __all__ = [
     "box_qp",
     "cost_gradient",
     "rollout",
+    "shift_jacobians",
     "shift_plan",
     "solve",
     "total_cost",
@@ -169,6 +183,8 @@ class ILQROptions:
     control_change_weight: np.ndarray | float = 0.0  # W, scalar or [m, m]
     u_prev: np.ndarray | float = 0.0  # u_{-1} for the control-change penalty
     max_state_norm: float = 1e8  # a rollout beyond this max-abs state is rejected
+    exact_final_gains: bool = True  # False: skip the certifying backward pass (MPC)
+    line_search_batch: int = 1  # step sizes rolled out together (needs dynamics.f_batch)
     callback: ProgressCallback | None = None
 
     def validated(self, m: int) -> ILQROptions:
@@ -182,6 +198,8 @@ class ILQROptions:
                 f"need 0 <= mu_init <= mu_max and mu_min > 0, got mu_init={self.mu_init}, "
                 f"mu_min={self.mu_min}, mu_max={self.mu_max}"
             )
+        if self.line_search_batch < 1:
+            raise ValueError(f"line_search_batch must be >= 1, got {self.line_search_batch}")
         if not self.alphas or any(not 0.0 < a <= 1.0 for a in self.alphas):
             raise ValueError(f"alphas must be a non-empty sequence in (0, 1], got {self.alphas}")
         lower = None if self.u_lower is None else _vec(self.u_lower, m, "u_lower")
@@ -237,6 +255,9 @@ class ILQRResult:
     timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
     K_uprev: np.ndarray | None = None  # [N, m, m] gain on u_{k-1} - u_bar_{k-1}, if penalised
     u_prev: np.ndarray | None = None  # [m] u_{-1} used for the control-change penalty
+    A: np.ndarray | None = None  # [N, n, n] Jacobians of the last evaluation
+    B: np.ndarray | None = None  # [N, n, m]
+    gains_at_nominal: bool = True  # k, K (and A, B) are about the returned X, U
 
     @property
     def horizon(self) -> int:
@@ -259,9 +280,21 @@ class ControlChangeDynamics:
     def f(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         return np.concatenate([self.base.f(x[: self.n0], u, k), u])
 
+    def __getattr__(self, name: str):  # f_batch only where the base dynamics has it
+        if name == "f_batch" and hasattr(self.base, "f_batch"):
+            return self._f_batch
+        raise AttributeError(name)
+
+    def _f_batch(self, X: np.ndarray, U: np.ndarray, k: int) -> np.ndarray:
+        return np.concatenate([self.base.f_batch(X[:, : self.n0], U, k), U], axis=1)
+
     def jacobians(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        A0, B0 = self.base.jacobians(X[:, : self.n0], U)
-        N, n0, m = X.shape[0], self.n0, self.control_dim
+        return self.augment(*self.base.jacobians(X[:, : self.n0], U))
+
+    @staticmethod
+    def augment(A0: np.ndarray, B0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Augmented Jacobians [N, n+m, n+m], [N, n+m, m] from the base ones."""
+        N, n0, m = B0.shape
         A = np.zeros((N, n0 + m, n0 + m))
         B = np.zeros((N, n0 + m, m))
         A[:, :n0, :n0] = A0
@@ -560,6 +593,47 @@ def _forward_pass(
     return Xn, Un, J
 
 
+def _forward_pass_batch(
+    dynamics: Dynamics,
+    cost: Cost,
+    X: np.ndarray,
+    U: np.ndarray,
+    k_ff: np.ndarray,
+    K_fb: np.ndarray,
+    alphas: tuple[float, ...],
+    lower: np.ndarray | None,
+    upper: np.ndarray | None,
+    max_state_norm: float,
+) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The rollouts of several step sizes at once through ``dynamics.f_batch``."""
+    N = U.shape[0]
+    a = np.asarray(alphas, dtype=np.float64)[:, None]
+    S = a.shape[0]
+    Xn = np.empty((S, *X.shape))
+    Un = np.empty((S, *U.shape))
+    Xn[:, 0] = X[0]
+    J = np.zeros(S)
+    alive = np.ones(S, dtype=bool)
+    for t in range(N):
+        u = U[t] + a * k_ff[t] + (Xn[:, t] - X[t]) @ K_fb[t].T
+        if lower is not None:
+            u = np.clip(u, lower, upper)
+        Un[:, t] = u
+        J += [float(cost.running(Xn[i, t], u[i], t)) if alive[i] else 0.0 for i in range(S)]
+        Xn[:, t + 1] = dynamics.f_batch(Xn[:, t], u, t)
+        bad = ~np.all(np.isfinite(Xn[:, t + 1]), axis=1)
+        bad |= np.max(np.abs(np.nan_to_num(Xn[:, t + 1], nan=np.inf)), axis=1) > max_state_norm
+        alive &= ~bad
+        Xn[~alive, t + 1] = X[t + 1]  # keep dead rows finite; their cost is discarded
+        if not alive.any():
+            break
+    out = []
+    for i in range(S):
+        Ji = J[i] + float(cost.terminal(Xn[i, N])) if alive[i] else np.inf
+        out.append((Xn[i], Un[i], Ji))
+    return out
+
+
 def _increase(mu: float, delta: float, o: ILQROptions) -> tuple[float, float]:
     delta = max(o.delta_0, delta * o.delta_0)
     return max(o.mu_min, mu * delta), delta
@@ -599,10 +673,21 @@ def _prepare(
     return dynamics, cost, x0, U0, o, u_prev, n
 
 
+def shift_jacobians(A: np.ndarray, B: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians [N, n, n], [N, n, m] shifted by ``s`` >= 0 steps, padded with the last."""
+    if s < 0:
+        raise ValueError(f"shift s must be >= 0, got {s}")
+    idx = np.minimum(np.arange(A.shape[0]) + s, A.shape[0] - 1)
+    return A[idx], B[idx]
+
+
 def _finish(res: ILQRResult, n0: int, u_prev: np.ndarray | None) -> ILQRResult:
     """Strip the control-change augmentation from a result."""
     if u_prev is None:
         return res
+    if res.A is not None:
+        res.A = res.A[:, :n0, :n0].copy()
+        res.B = res.B[:, :n0].copy()
     res.K_uprev = res.K[:, :, n0:].copy()
     res.K = res.K[:, :, :n0].copy()
     res.X = res.X[:, :n0].copy()
@@ -616,15 +701,28 @@ def solve(
     x0: np.ndarray,
     U0: np.ndarray,
     options: ILQROptions | None = None,
+    jacobians0: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> ILQRResult:
     """Minimise ``J`` over controls from the warm start ``U0`` [N, m] (see module docstring).
 
-    ``x0`` [n] is the fixed initial state. Raises ValueError for malformed inputs.
+    ``x0`` [n] is the fixed initial state. ``jacobians0`` = ``(A [N, n, n], B [N, n, m])``
+    replaces the first Jacobian evaluation (MPC). Raises ValueError for malformed inputs.
     """
     t_start = time.perf_counter()
     dyn, cst, x0, U, o, u_prev, n0 = _prepare(dynamics, cost, x0, U0, options)
     N, m = U.shape
     n = x0.shape[0]
+    if jacobians0 is not None:
+        A0 = np.asarray(jacobians0[0], dtype=np.float64)
+        B0 = np.asarray(jacobians0[1], dtype=np.float64)
+        if A0.shape != (N, n0, n0) or B0.shape != (N, n0, m):
+            raise ValueError(
+                f"jacobians0 must have shapes ({N}, {n0}, {n0}) and ({N}, {n0}, {m}), got "
+                f"{A0.shape} and {B0.shape}"
+            )
+        if u_prev is not None:
+            A0, B0 = ControlChangeDynamics.augment(A0, B0)
+        jacobians0 = (A0, B0)
     lower, upper = o.u_lower, o.u_upper
     timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
 
@@ -649,10 +747,24 @@ def solve(
     A = B = None
     d = None
     Phi_x = Phi_xx = None
+    gains_at_nominal = True
     while True:
+        if need_derivs and it > 0 and not o.exact_final_gains:
+            # Stop without a new linearisation; the gains are those of the last pass.
+            stop = ("cost_change" if last_rel_change < o.rel_cost_tol else
+                    "cancelled" if cancelled else
+                    "max_iterations" if it >= o.max_iterations else None)
+            if stop is not None:
+                termination = stop
+                gains_at_nominal = False
+                break
         if need_derivs:
             t0 = time.perf_counter()
-            A, B = dyn.jacobians(X[:-1], U)
+            if jacobians0 is not None:
+                A, B = jacobians0
+                jacobians0 = None
+            else:
+                A, B = dyn.jacobians(X[:-1], U)
             d = cst.running_derivatives(X[:-1], U)
             Phi_x, Phi_xx = cst.terminal_derivatives(X[-1])
             timings["derivatives"] += time.perf_counter() - t0
@@ -689,21 +801,33 @@ def solve(
         t0 = time.perf_counter()
         dV1, dV2 = bw.expected
         accepted = 0.0
-        for alpha in o.alphas:
-            Xn, Un, Jn = _forward_pass(dyn, cst, X, U, k_ff, K_fb, alpha, lower, upper,
-                                       o.max_state_norm)
-            expected = -(alpha * dV1 + alpha * alpha * dV2)
-            actual = J - Jn
-            if not np.isfinite(Jn):
-                continue
-            z = actual / expected if expected > 0 else np.sign(actual)
-            if z > o.armijo:
-                accepted = alpha
+        batch = o.line_search_batch if hasattr(dyn, "f_batch") else 1
+        for c0 in range(0, len(o.alphas), batch):
+            chunk = o.alphas[c0 : c0 + batch]
+            if batch == 1:
+                trials = [_forward_pass(dyn, cst, X, U, k_ff, K_fb, chunk[0], lower, upper,
+                                        o.max_state_norm)]
+            else:
+                trials = _forward_pass_batch(dyn, cst, X, U, k_ff, K_fb, chunk, lower, upper,
+                                             o.max_state_norm)
+            for alpha, trial in zip(chunk, trials):
+                Jn = trial[2]
+                expected = -(alpha * dV1 + alpha * alpha * dV2)
+                actual = J - Jn
+                if not np.isfinite(Jn):
+                    continue
+                z = actual / expected if expected > 0 else np.sign(actual)
+                if z > o.armijo:
+                    accepted = alpha
+                    best = trial
+                    break
+            if accepted > 0.0:
                 break
         timings["forward"] += time.perf_counter() - t0
         it += 1
         mu_hist.append(mu)
         if accepted > 0.0:
+            Xn, Un, Jn = best
             last_rel_change = (J - Jn) / max(abs(J), 1e-12)
             X, U, J = Xn, Un, Jn
             mu, delta = _decrease(mu, delta, o)
@@ -732,5 +856,8 @@ def solve(
         converged=termination in ("gradient", "cost_change"),
         termination=termination,
         timings=timings,
+        A=A,
+        B=B,
+        gains_at_nominal=gains_at_nominal,
     )
     return _finish(res, n0, u_prev)

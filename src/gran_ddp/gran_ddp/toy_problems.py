@@ -100,6 +100,10 @@ class Pendulum:
     ) -> None:
         self.dt, self.g, self.length, self.mass, self.damping = dt, g, length, mass, damping
 
+    def f_batch(self, X: np.ndarray, U: np.ndarray, k: int = 0) -> np.ndarray:
+        """Batched f: [B, 2], [B, 1] -> [B, 2]."""
+        return np.stack([self.f(x, u, k) for x, u in zip(X, U)])
+
     def f(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
         th, om = x
         acc = (-(self.g / self.length) * np.sin(th) - self.damping * om

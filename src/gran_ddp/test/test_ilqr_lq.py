@@ -123,3 +123,37 @@ def test_bad_inputs_raise_clear_errors():
         solve(dyn, cost, x0, np.zeros((N, 2)), ILQROptions(u_lower=1.0, u_upper=-1.0))
     with pytest.raises(ValueError, match="delta_0"):
         solve(dyn, cost, x0, np.zeros((N, 2)), ILQROptions(delta_0=1.0))
+
+
+def test_mpc_options_jacobians0_and_inexact_final_gains():
+    from gran_ddp.ilqr import shift_jacobians
+    from gran_ddp.toy_problems import Pendulum
+
+    pend = Pendulum()
+    cost = GranularCost(np.diag([0.1, 0.01]), np.diag([100.0, 10.0]), 0.01,
+                        np.array([np.pi, 0.0]))
+    x0, U0 = np.zeros(2), 0.1 * np.ones((40, 1))
+    exact = solve(pend, cost, x0, U0, ILQROptions(max_iterations=3))
+    X0 = rollout(pend, x0, U0)
+    given = solve(pend, cost, x0, U0, ILQROptions(max_iterations=3),
+                  jacobians0=pend.jacobians(X0[:-1], U0))
+    np.testing.assert_array_equal(given.U, exact.U)
+    np.testing.assert_array_equal(given.K, exact.K)
+    assert exact.gains_at_nominal and exact.A.shape == (40, 2, 2)
+    cheap = solve(pend, cost, x0, U0, ILQROptions(max_iterations=3, exact_final_gains=False))
+    assert not cheap.gains_at_nominal and cheap.termination == "max_iterations"
+    np.testing.assert_array_equal(cheap.U, exact.U)  # same iterates, older gains
+    assert np.abs(cheap.K - exact.K).max() > 0
+    # Stale (shifted) Jacobians still give a decrease of the true cost.
+    A, B = shift_jacobians(exact.A, exact.B, 1)
+    np.testing.assert_array_equal(A[-1], exact.A[-1])
+    np.testing.assert_array_equal(A[0], exact.A[1])
+    stale = solve(pend, cost, exact.X[1], np.roll(exact.U, -1, axis=0),
+                  ILQROptions(max_iterations=1, exact_final_gains=False), jacobians0=(A, B))
+    assert stale.cost_history[-1] <= stale.cost_history[0]
+    with pytest.raises(ValueError, match="jacobians0"):
+        solve(pend, cost, x0, U0, jacobians0=(A[:3], B[:3]))
+    # With the control-change augmentation the Jacobians are given in the original state.
+    aug = solve(pend, cost, x0, U0, ILQROptions(max_iterations=2, control_change_weight=0.1),
+                jacobians0=pend.jacobians(X0[:-1], U0))
+    assert aug.A.shape == (40, 2, 2) and aug.K.shape == (40, 1, 2)

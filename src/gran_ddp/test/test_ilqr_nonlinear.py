@@ -198,3 +198,19 @@ def test_regularisation_limit_termination():
     res = solve(dyn, NoTerminal(), np.array([1.0]), np.zeros((3, 1)), ILQROptions(mu_max=0.5))
     assert res.termination == "regularisation_limit" and not res.converged
     assert np.all(res.K == 0.0) and res.iterations == 0
+
+
+@pytest.mark.parametrize("batch", [2, 5])
+def test_batched_line_search_gives_the_same_iterates(batch):
+    pend, cost, x0, U0 = _pendulum()
+    o = ILQROptions(u_lower=-5.0, u_upper=5.0, control_change_weight=0.1)
+    seq = solve(pend, cost, x0, U0, o)
+    par = solve(pend, cost, x0, U0, ILQROptions(u_lower=-5.0, u_upper=5.0,
+                                                control_change_weight=0.1,
+                                                line_search_batch=batch))
+    assert par.iterations == seq.iterations
+    np.testing.assert_array_equal(par.alpha_history, seq.alpha_history)
+    # Same arithmetic per row (f_batch loops over f): equal to rounding of the matrix
+    # products of the feedback term.
+    np.testing.assert_allclose(par.U, seq.U, atol=1e-10)
+    np.testing.assert_allclose(par.K, seq.K, atol=1e-9, rtol=1e-9)

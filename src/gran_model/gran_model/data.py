@@ -79,21 +79,42 @@ def as_episode(obj: Any, name: str = "episode") -> Episode:
     return Episode(pos, box, vel, acc, walls, info)
 
 
-def subsample_walls(walls: np.ndarray, count: int) -> np.ndarray:
-    """Pick `count` wall particles by deterministic farthest-point sampling.
+WALL_SAMPLING = ("contour", "fps")
+
+
+def subsample_walls(walls: np.ndarray, count: int, method: str = "contour") -> np.ndarray:
+    """Pick `count` of the wall particles as the rigid box nodes (deterministic).
+
+    Methods:
+        "contour": order the particles along the open box's U-shaped contour (left wall top
+            -> floor -> right wall top, by the angle seen from the top centre of the box,
+            measured from the downward vertical) and take `count` evenly spaced ones,
+            both top ends included. Symmetric for a symmetric box, and the picked positions
+            move continuously with the box width.
+        "fps": farthest-point sampling from the lowest-left particle.
 
     Args:
         walls: [n_w, 2] wall particles (box frame, m).
         count: number to keep (all are kept, in order, if count >= n_w).
+        method: one of WALL_SAMPLING.
 
     Returns:
-        [count, 2] (or [n_w, 2]) box particles, starting from the lowest-left particle.
+        [count, 2] (or [n_w, 2]) box particles.
     """
     walls = np.asarray(walls, dtype=np.float64)
     if count < 1:
         raise ValueError(f"box particle count must be >= 1, got {count}")
+    if method not in WALL_SAMPLING:
+        raise ValueError(f"wall sampling must be one of {WALL_SAMPLING}, got {method!r}")
     if count >= walls.shape[0]:
         return walls.copy()
+    if method == "contour":
+        top = np.array([0.5 * (walls[:, 0].min() + walls[:, 0].max()), walls[:, 1].max()])
+        rel = walls - top
+        theta = np.arctan2(rel[:, 0], -rel[:, 1])  # -pi/2 left top .. 0 floor .. pi/2 right
+        order = np.lexsort((walls[:, 1], walls[:, 0], theta))
+        pick = np.round(np.linspace(0, walls.shape[0] - 1, count)).astype(int)
+        return walls[order[pick]]
     start = int(np.lexsort((walls[:, 0], walls[:, 1]))[0])
     chosen = [start]
     dist = np.sum((walls - walls[start]) ** 2, axis=1)
@@ -130,9 +151,10 @@ class ReducedEpisode:
 
 
 def reduce_episode(
-    episode: Any, pca: PCABasis, num_box_particles: int, keep_positions: bool = True
+    episode: Any, pca: PCABasis, num_box_particles: int, keep_positions: bool = True,
+    wall_sampling: str = "contour",
 ) -> ReducedEpisode:
-    """Project an episode with the PCA basis and subsample its walls."""
+    """Project an episode with the PCA basis and subsample its walls (subsample_walls)."""
     ep = as_episode(episode)
     if ep.positions.shape[1] != pca.num_particles:
         raise ValueError(
@@ -143,7 +165,7 @@ def reduce_episode(
         z=pca.project(ep.positions),
         box=ep.box_pos.copy(),
         accel=ep.accel.copy(),
-        box_particles=subsample_walls(ep.walls, num_box_particles),
+        box_particles=subsample_walls(ep.walls, num_box_particles, wall_sampling),
         positions=ep.positions if keep_positions else None,
         episode_id=ep.episode_id,
     )
@@ -293,8 +315,9 @@ def load_dataset(directory: str | Path, limit: int | None = None) -> tuple[list[
     """Load the episodes of a dataset directory.
 
     Layout (docs/ARCHITECTURE.md): DIR/manifest.json and DIR/episodes/<episode_id>/ (one
-    rosbag2 bag, read with gran_common.bagio.read_episode) or DIR/episodes/<episode_id>.npz.
-    Episodes whose manifest status is not ok/done are skipped.
+    rosbag2 bag, read with gran_common.bagio.read_episode; the entry's "path" relative to DIR
+    if given) or DIR/episodes/<episode_id>.npz. Episodes whose manifest status is not
+    ok/done (e.g. "pending") are skipped.
 
     Returns:
         (episodes, info) with info = {"manifest_sha256", "directory", "episode_ids"}.
@@ -317,7 +340,7 @@ def load_dataset(directory: str | Path, limit: int | None = None) -> tuple[list[
     for e in entries:
         ep_id = e["episode_id"]
         npz = directory / "episodes" / f"{ep_id}.npz"
-        bag = directory / "episodes" / ep_id
+        bag = directory / str(e.get("path", f"episodes/{ep_id}"))
         if npz.is_file():
             ep = load_episode_npz(npz)
         elif bag.is_dir():

@@ -4,9 +4,10 @@ One-step and full-rollout errors (all controlled frames) in subspace and full sp
 episode and aggregated, for the learned model and the baselines (constant velocity; linear
 ridge model of the reduced dynamics). Writes OUT/evaluation.json, evaluation.md, rollout.png.
 
-Episodes: if DIR is the dataset the model was trained on (same manifest hash), the
-held-out validation split is evaluated by default (--split val|train|all); for any other
-dataset all its episodes are evaluated.
+Episodes (--split, matched by episode id against the model's metadata): "heldout" (default,
+every episode not used for fitting: the validation split plus episodes the model never
+saw), "val" (the validation split used for early stopping), "unseen" (in neither split),
+"train", or "all".
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="model directory")
     p.add_argument("--data", required=True, help="dataset directory (with manifest.json)")
     p.add_argument("--out", default=None, help="output directory (default MODEL/evaluation)")
-    p.add_argument("--split", choices=("val", "train", "all"), default="val",
-                   help="which episodes of the training dataset to evaluate")
+    p.add_argument("--split", choices=("heldout", "val", "unseen", "train", "all"),
+                   default="heldout", help="which episodes to evaluate (see above)")
     p.add_argument("--limit", type=int, default=None, help="evaluate at most N episodes")
     p.add_argument("--no-baselines", action="store_true", help="evaluate only the model")
     p.add_argument("--ridge", type=float, default=1e-6,
@@ -52,21 +53,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     training = meta.get("training", {})
     same = meta.get("dataset", {}).get("manifest_sha256") == info["manifest_sha256"]
     by_id = {e.episode_id: e for e in episodes}
-    if same and args.split != "all":
-        wanted = training.get("val_episodes" if args.split == "val" else "train_episodes", [])
-        selection = [by_id[i] for i in wanted if i in by_id]
-        note = f"{args.split} split of the training dataset"
-    else:
-        selection = list(episodes)
-        note = "all episodes" + ("" if same else " (dataset differs from the training data)")
+    train_ids = set(training.get("train_episodes", []))
+    val_ids = set(training.get("val_episodes", [])) - train_ids
+    keep = {"heldout": lambda i: i not in train_ids, "val": lambda i: i in val_ids,
+            "unseen": lambda i: i not in train_ids and i not in val_ids,
+            "train": lambda i: i in train_ids, "all": lambda i: True}[args.split]
+    selection = [e for e in episodes if keep(e.episode_id)]
+    note = (f"split '{args.split}': {len(selection)} of {len(episodes)} episodes"
+            + ("" if same else " (manifest differs from the one trained on)"))
     if args.limit is not None:
         selection = selection[: args.limit]
     if not selection:
-        print("evaluate: error: no episodes to evaluate", file=sys.stderr)
+        print(f"evaluate: error: no episodes in split {args.split!r}", file=sys.stderr)
         return 2
     C, nb = model.history, model.config.num_box_particles
     try:
-        reduced = [reduce_episode(e, model.pca, nb) for e in selection]
+        ws = model.config.wall_sampling
+        reduced = [reduce_episode(e, model.pca, nb, wall_sampling=ws) for e in selection]
     except ValueError as exc:
         print(f"evaluate: error: {exc}", file=sys.stderr)
         return 2
@@ -81,7 +84,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             train_eps = [by_id[i] for i in training.get("train_episodes", []) if i in by_id]
             if train_eps:
-                tw = make_windows([reduce_episode(e, model.pca, nb) for e in train_eps], C)
+                tw = make_windows([reduce_episode(e, model.pca, nb, wall_sampling=ws)
+                                   for e in train_eps], C)
                 predictors["linear"] = LinearDynamics.fit(tw, args.ridge)
                 linear_note = f"refitted on {len(train_eps)} training episodes"
     results = evaluate(predictors, reduced, model.pca, C)

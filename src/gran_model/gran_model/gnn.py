@@ -4,8 +4,9 @@ After Sanchez-Gonzalez et al. 2020, "Learning to simulate complex physics with g
 networks" (GNS), as used by the paper on PCA-reduced particles. Pipeline:
 
 1. preprocess: nodes = m reduced particles + n_b rigid box particles (box frame, constant),
-   FULLY CONNECTED (every ordered pair i != j is an edge; no radius, as the paper notes that
-   subspace relations are not proximity based). Node features: normalised position,
+   fully connected without a radius (the paper notes that subspace relations are not
+   proximity based): every ordered pair i != j is an edge, except box-box pairs unless
+   GNSConfig.box_box_edges (see there). Node features: normalised position,
    C normalised finite-difference velocities (zero for the box), a learned type embedding
    (type 0 = box; reduced particles: one type per mode, or one shared "sand" type) and the
    normalised global features [box position, velocity, acceleration, commanded u].
@@ -13,7 +14,7 @@ networks" (GNS), as used by the paper on PCA-reduced particles. Pipeline:
    node coordinates and its length.
 2. encode: node and edge MLPs to a latent of size L.
 3. process: M interaction-network steps with residual connections and unshared weights,
-   e_ij += phi_e([e_ij, v_i, v_j]);  v_i += phi_v([v_i, sum_j e_ij]).
+   e_ij += phi_e([e_ij, v_i, v_j]);  v_i += phi_v([v_i, sum_j e_ij]) (sum over senders j).
 4. decode: an MLP gives the normalised acceleration label of every reduced particle.
 5. postprocess: a = out * acc_std + acc_mean (= z_{k+1} - 2 z_k + z_{k-1}); semi-implicit
    Euler with dt absorbed: z_{k+1} = z_k + (z_k - z_{k-1}) + a.
@@ -48,18 +49,30 @@ class GNSConfig:
         mp_steps: M, message-passing steps.
         type_embedding: size of the particle type embedding.
         per_mode_types: one type per mode (True) or one shared type for reduced particles.
+        box_box_edges: also connect box particles with each other (the complete graph).
+            Off by default: the box is rigid, so box-box displacements are constant and
+            every reduced particle already exchanges messages with every box particle and
+            every other reduced particle; leaving them out cuts the edges from N(N-1) to
+            N(N-1) - n_b(n_b-1) (240 -> 184 for m = 8, n_b = 8; 552 -> 312 for n_b = 16).
+        activation: hidden-layer nonlinearity, one of ACTIVATIONS ("relu" as GNS; "silu"
+            or "tanh" give a smooth model with continuous Jacobians).
+        wall_sampling: how the box nodes are picked from the wall particles
+            (gran_model.data.subsample_walls: "contour" or "fps").
         dt: frame period (s), for the global box velocity and acceleration features.
     """
 
     num_modes: int = 8
     history: int = 5
-    num_box_particles: int = 16
+    num_box_particles: int = 8
     latent: int = 64
     mlp_hidden: int = 64
     mlp_layers: int = 2
     mp_steps: int = 3
     type_embedding: int = 8
     per_mode_types: bool = True
+    box_box_edges: bool = False
+    activation: str = "relu"
+    wall_sampling: str = "contour"
     dt: float = 1.0 / 60.0
 
     def __post_init__(self) -> None:
@@ -72,6 +85,12 @@ class GNSConfig:
         for name, (value, low) in checks.items():
             if int(value) != value or value < low:
                 raise ValueError(f"GNSConfig.{name} must be an integer >= {low}, got {value}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"GNSConfig.activation must be one of {sorted(ACTIVATIONS)}, "
+                             f"got {self.activation!r}")
+        if self.wall_sampling not in ("contour", "fps"):
+            raise ValueError(f"GNSConfig.wall_sampling must be 'contour' or 'fps', got "
+                             f"{self.wall_sampling!r}")
         if not self.dt > 0:
             raise ValueError(f"GNSConfig.dt must be > 0 s, got {self.dt}")
 
@@ -87,12 +106,16 @@ class GNSConfig:
         return cls(**data)
 
 
-def mlp(inp: int, out: int, hidden: int, layers: int, layer_norm: bool) -> nn.Sequential:
-    """MLP with `layers` ReLU hidden layers; optional LayerNorm on the output."""
+ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
+
+
+def mlp(inp: int, out: int, hidden: int, layers: int, layer_norm: bool,
+        activation: str = "relu") -> nn.Sequential:
+    """MLP with `layers` hidden layers (activation); optional LayerNorm on the output."""
     mods: list[nn.Module] = []
     width = inp
     for _ in range(layers):
-        mods += [nn.Linear(width, hidden), nn.ReLU()]
+        mods += [nn.Linear(width, hidden), ACTIVATIONS[activation]()]
         width = hidden
     mods.append(nn.Linear(width, out))
     if layer_norm:
@@ -100,23 +123,61 @@ def mlp(inp: int, out: int, hidden: int, layers: int, layer_norm: bool) -> nn.Se
     return nn.Sequential(*mods)
 
 
-class InteractionBlock(nn.Module):
-    """One message-passing step on a dense fully connected graph (residual updates)."""
+class EdgeMLP(nn.Module):
+    """MLP on [e_ij, v_i, v_j] with the first layer split into node and edge parts.
 
-    def __init__(self, latent: int, hidden: int, layers: int) -> None:
+    W [e; v_i; v_j] = W_e e + (W_r v)_i + (W_s v)_j: the node terms are computed once per
+    node and gathered, which is exact and cheaper than concatenating per edge.
+    """
+
+    def __init__(self, latent: int, hidden: int, layers: int, activation: str = "relu") -> None:
         super().__init__()
-        self.edge_mlp = mlp(3 * latent, latent, hidden, layers, layer_norm=True)
-        self.node_mlp = mlp(2 * latent, latent, hidden, layers, layer_norm=True)
+        width = hidden if layers > 0 else latent
+        self.lin_e = nn.Linear(latent, width)
+        self.lin_r = nn.Linear(latent, width, bias=False)
+        self.lin_s = nn.Linear(latent, width, bias=False)
+        rest: list[nn.Module] = []
+        for i in range(layers):
+            rest += [ACTIVATIONS[activation](),
+                     nn.Linear(hidden, hidden if i < layers - 1 else latent)]
+        rest.append(nn.LayerNorm(latent))
+        self.rest = nn.Sequential(*rest)
 
-    def forward(self, v: torch.Tensor, e: torch.Tensor, mask: torch.Tensor) -> tuple:
-        """v: [B, N, L] nodes; e: [B, N, N, L] edges (receiver, sender); mask: [N, N, 1]."""
-        N = v.shape[1]
-        recv = v[:, :, None, :].expand(-1, -1, N, -1)
-        send = v[:, None, :, :].expand(-1, N, -1, -1)
-        e = e + self.edge_mlp(torch.cat([e, recv, send], dim=-1))
-        agg = (e * mask).sum(dim=2)
+    def forward(self, e: torch.Tensor, v: torch.Tensor, recv: torch.Tensor,
+                send: torch.Tensor) -> torch.Tensor:
+        """e: [B, E, L]; v: [B, N, L]; recv, send: [E] node indices. Returns [B, E, L]."""
+        h = self.lin_e(e) + self.lin_r(v)[:, recv] + self.lin_s(v)[:, send]
+        return self.rest(h)
+
+
+class InteractionBlock(nn.Module):
+    """One message-passing step (residual edge and node updates, sum aggregation)."""
+
+    def __init__(self, latent: int, hidden: int, layers: int, activation: str = "relu") -> None:
+        super().__init__()
+        self.edge_mlp = EdgeMLP(latent, hidden, layers, activation)
+        self.node_mlp = mlp(2 * latent, latent, hidden, layers, True, activation)
+
+    def forward(self, v: torch.Tensor, e: torch.Tensor, recv: torch.Tensor, send: torch.Tensor,
+                incidence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """v: [B, N, L]; e: [B, E, L]; incidence: [N, E] (1 where node is the receiver)."""
+        e = e + self.edge_mlp(e, v, recv, send)
+        agg = torch.einsum("ne,bel->bnl", incidence.to(e.dtype), e)
         v = v + self.node_mlp(torch.cat([v, agg], dim=-1))
         return v, e
+
+
+def graph_edges(num_modes: int, num_box: int, box_box: bool) -> tuple[torch.Tensor, ...]:
+    """(receivers [E], senders [E], incidence [N, E]) of the graph; nodes 0..m-1 are the
+    reduced particles, m..m+n_b-1 the box particles; no self edges."""
+    N = num_modes + num_box
+    pairs = [(i, j) for i in range(N) for j in range(N)
+             if i != j and (box_box or i < num_modes or j < num_modes)]
+    recv = torch.tensor([p[0] for p in pairs], dtype=torch.long)
+    send = torch.tensor([p[1] for p in pairs], dtype=torch.long)
+    incidence = torch.zeros(N, len(pairs))
+    incidence[recv, torch.arange(len(pairs))] = 1.0
+    return recv, send, incidence
 
 
 def _buffer(x: np.ndarray) -> torch.Tensor:
@@ -141,16 +202,20 @@ class GNS(nn.Module):
         types = torch.zeros(c.num_modes + c.num_box_particles, dtype=torch.long)
         types[: c.num_modes] = torch.arange(1, c.num_modes + 1) if c.per_mode_types else 1
         self.register_buffer("node_types", types, persistent=False)
-        n = c.num_modes + c.num_box_particles
-        self.register_buffer("edge_mask", (1.0 - torch.eye(n))[:, :, None], persistent=False)
+        recv, send, incidence = graph_edges(c.num_modes, c.num_box_particles, c.box_box_edges)
+        self.register_buffer("receivers", recv, persistent=False)
+        self.register_buffer("senders", send, persistent=False)
+        self.register_buffer("incidence", incidence, persistent=False)
         self.type_embedding = nn.Embedding(num_types, c.type_embedding)
         node_in = 2 + 2 * c.history + 7 + c.type_embedding
-        self.node_encoder = mlp(node_in, c.latent, c.mlp_hidden, c.mlp_layers, True)
-        self.edge_encoder = mlp(3, c.latent, c.mlp_hidden, c.mlp_layers, True)
+        act = c.activation
+        self.node_encoder = mlp(node_in, c.latent, c.mlp_hidden, c.mlp_layers, True, act)
+        self.edge_encoder = mlp(3, c.latent, c.mlp_hidden, c.mlp_layers, True, act)
         self.processor = nn.ModuleList(
-            InteractionBlock(c.latent, c.mlp_hidden, c.mlp_layers) for _ in range(c.mp_steps)
+            InteractionBlock(c.latent, c.mlp_hidden, c.mlp_layers, act)
+            for _ in range(c.mp_steps)
         )
-        self.decoder = mlp(c.latent, 2, c.mlp_hidden, c.mlp_layers, False)
+        self.decoder = mlp(c.latent, 2, c.mlp_hidden, c.mlp_layers, False, act)
 
     def stats(self) -> NormStats:
         """The normalisation statistics held in the buffers (float64 numpy)."""
@@ -212,14 +277,13 @@ class GNS(nn.Module):
         vel_all = torch.cat([vel, vel.new_zeros(B, nb, 2 * C)], dim=1)
         emb = self.type_embedding(self.node_types).to(z_hist.dtype).expand(B, N, -1)
         node_feat = torch.cat([P, vel_all, glob[:, None, :].expand(B, N, 7), emb], dim=-1)
-        disp = P[:, :, None, :] - P[:, None, :, :]  # [B, N, N, 2], receiver - sender
+        disp = P[:, self.receivers] - P[:, self.senders]  # [B, E, 2], receiver - sender
         dist = torch.sqrt((disp**2).sum(-1, keepdim=True) + 1e-12)
         edge_feat = torch.cat([disp, dist], dim=-1)
         v = self.node_encoder(node_feat)
         e = self.edge_encoder(edge_feat)
-        mask = self.edge_mask.to(v.dtype)
         for block in self.processor:
-            v, e = block(v, e, mask)
+            v, e = block(v, e, self.receivers, self.senders, self.incidence)
         return self.decoder(v[:, :m])
 
     def forward(

@@ -179,7 +179,9 @@ class PCABasis:
             q: [..., n_n, 2] reconstructed positions (m).
         """
         if z.shape[-2:] != (self.num_modes, 2):
-            raise ValueError(f"reconstruct expects [..., {self.num_modes}, 2], got {tuple(z.shape)}")
+            raise ValueError(
+                f"reconstruct expects [..., {self.num_modes}, 2], got {tuple(z.shape)}"
+            )
         if torch is not None and isinstance(z, torch.Tensor):
             mean, W = self._torch_params(z)
             return torch.einsum("...md,nm->...nd", z, W) + mean[:, None]

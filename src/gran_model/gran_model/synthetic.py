@@ -5,12 +5,14 @@ each mode amplitude a_k a damped oscillator driven by the box acceleration u:
 
     a_{k,t+1} = 2 a_{k,t} - a_{k,t-1}
                 + dt^2 (-omega_k^2 a_{k,t} - 2 zeta omega_k (a_{k,t} - a_{k,t-1}) / dt
-                        - gain_k u_t + nonlinear * sin(a_{k,t} / scale_k))
+                        - gain_k u_t - nonlinear * omega_k^2 a_{k,t}^3 / scale^2)
 
 The box follows b_{t+1} = 2 b_t - b_{t-1} + [u_t dt^2, 0] from b_0 = b_1 = ... = (0.5, 0).
 Commands are zero for the C+1 settling frames, then a sinusoid of random frequency and
-amplitude, as in the dataset design. Positions are exactly rank K + mean, so PCA with
->= K modes reconstructs them up to round-off.
+amplitude, as in the dataset design. `nonlinear` > 0 adds a cubic (hardening) spring, as
+strong as the linear one at |a| = scale = 1 mm. The x and y rows of the data matrix span
+at most 2K + 1 centred directions, so PCA with 2K + 1 modes reconstructs them up to
+round-off.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def make_synthetic_episodes(
         frames: F (including the settle frames).
         settle_frames: C+1 leading frames with zero command.
         dt: frame period (s).
-        nonlinear: strength of the sin term (1/s^2 times scale); 0 for linear dynamics.
+        nonlinear: strength of the cubic spring (dimensionless); 0 for linear dynamics.
         seed: random seed; the hidden modes and oscillators are shared by all episodes.
     """
     rng = np.random.default_rng(seed)
@@ -61,7 +63,7 @@ def make_synthetic_episodes(
     omega = rng.uniform(4.0, 20.0, size=hidden_modes)  # rad/s
     zeta = rng.uniform(0.05, 0.3, size=hidden_modes)
     gain = rng.uniform(0.5, 2.0, size=hidden_modes) * 1e-2 * rng.choice([-1, 1], hidden_modes)
-    scale = 1e-3 * np.ones(hidden_modes)
+    scale = 3e-3  # [m] amplitude at which the cubic spring equals the linear one
     episodes = []
     for e in range(num_episodes):
         freq = rng.uniform(0.5, 3.0)
@@ -78,7 +80,7 @@ def make_synthetic_episodes(
         for t in range(1, frames - 1):
             vel = (a[t] - a[t - 1]) / dt
             acc = (-omega**2 * a[t] - 2 * zeta * omega * vel - gain * accel[t]
-                   + nonlinear * np.sin(a[t] / scale))
+                   - nonlinear * omega**2 * a[t] ** 3 / scale**2)
             a[t + 1] = 2 * a[t] - a[t - 1] + dt**2 * acc
             box[t + 1] = 2 * box[t] - box[t - 1]
             box[t + 1, 0] += accel[t] * dt**2

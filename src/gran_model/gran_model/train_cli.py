@@ -30,12 +30,14 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("network")
     g.add_argument("--history", type=int, default=d.history, help="C, velocities of history")
     g.add_argument("--box-particles", type=int, default=d.num_box_particles,
-                   help="rigid box nodes (farthest-point subsample of the walls)")
+                   help="rigid box nodes (subsample of the wall particles)")
     g.add_argument("--latent", type=int, default=d.latent)
     g.add_argument("--hidden", type=int, default=d.mlp_hidden, help="MLP hidden width")
     g.add_argument("--mlp-layers", type=int, default=d.mlp_layers, help="MLP hidden layers")
     g.add_argument("--mp-steps", type=int, default=d.mp_steps, help="message-passing steps M")
     g.add_argument("--type-embedding", type=int, default=d.type_embedding)
+    g.add_argument("--wall-sampling", choices=("contour", "fps"), default=d.wall_sampling,
+                   help="how the box nodes are picked from the wall particles")
     g.add_argument("--shared-type", action="store_true",
                    help="one particle type for all reduced particles (default: one per mode)")
     g = p.add_argument_group("optimisation")
@@ -65,7 +67,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         num_modes=a.modes, variance=a.variance, history=a.history,
         num_box_particles=a.box_particles, latent=a.latent, mlp_hidden=a.hidden,
         mlp_layers=a.mlp_layers, mp_steps=a.mp_steps, type_embedding=a.type_embedding,
-        per_mode_types=not a.shared_type, epochs=a.epochs, batch_size=a.batch_size, lr=a.lr,
+        per_mode_types=not a.shared_type, wall_sampling=a.wall_sampling, epochs=a.epochs,
+        batch_size=a.batch_size, lr=a.lr,
         lr_final=a.lr_final, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
         noise_scale=a.noise, val_fraction=a.val_fraction, split_seed=a.split_seed,
         seed=a.seed, eval_every=a.eval_every, patience=a.patience,

@@ -33,7 +33,12 @@ import torch
 
 from gran_model.baselines import LinearDynamics
 from gran_model.data import (
-    ReducedEpisode, Windows, as_episode, episode_frame_dt, make_windows, reduce_episode,
+    ReducedEpisode,
+    Windows,
+    as_episode,
+    episode_frame_dt,
+    make_windows,
+    reduce_episode,
     split_episodes,
 )
 from gran_model.evaluation import rollout_batch
@@ -56,13 +61,14 @@ class TrainConfig:
     num_modes: int = 8
     variance: float | None = None  # if set, PCA keeps modes up to this variance fraction
     history: int = 5
-    num_box_particles: int = 16
+    num_box_particles: int = 8
     latent: int = 64
     mlp_hidden: int = 64
     mlp_layers: int = 2
     mp_steps: int = 3
     type_embedding: int = 8
     per_mode_types: bool = True
+    wall_sampling: str = "contour"  # box nodes from the walls: "contour" or "fps"
     epochs: int = 100
     batch_size: int = 64
     lr: float = 1e-3
@@ -99,7 +105,8 @@ class TrainConfig:
                          num_box_particles=self.num_box_particles, latent=self.latent,
                          mlp_hidden=self.mlp_hidden, mlp_layers=self.mlp_layers,
                          mp_steps=self.mp_steps, type_embedding=self.type_embedding,
-                         per_mode_types=self.per_mode_types, dt=dt)
+                         per_mode_types=self.per_mode_types,
+                         wall_sampling=self.wall_sampling, dt=dt)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -233,6 +240,18 @@ def plot_training(rows: list[dict[str, float]], out_dir: Path) -> None:
     plt.close(fig)
 
 
+def pca_quality(pca: PCABasis, train_eps: Sequence[Any], val_eps: Sequence[Any]
+                ) -> dict[str, float]:
+    """Retained variance and mean per-frame reconstruction RMSE (m) on train and held-out
+    episodes."""
+    def mean_rmse(eps: Sequence[Any]) -> float:
+        return float(np.mean([pca.reconstruction_rmse(e.positions).mean() for e in eps]))
+
+    return {"num_modes": pca.num_modes, "retained_variance": pca.retained_variance(),
+            "train_reconstruction_rmse": mean_rmse(train_eps),
+            "val_reconstruction_rmse": mean_rmse(val_eps)}
+
+
 def prepare(episodes: Sequence[Any], cfg: TrainConfig) -> dict[str, Any]:
     """Split, fit PCA on the training episodes, reduce, window. Deterministic."""
     eps = [as_episode(e, name=f"episode {i}") for i, e in enumerate(episodes)]
@@ -253,7 +272,8 @@ def prepare(episodes: Sequence[Any], cfg: TrainConfig) -> dict[str, Any]:
     dt = episode_frame_dt(eps)
     pca = fit_pca([eps[i].positions for i in train_idx],
                   num_modes=None if cfg.variance else cfg.num_modes, variance=cfg.variance)
-    red = [reduce_episode(e, pca, cfg.num_box_particles) for e in eps]
+    red = [reduce_episode(e, pca, cfg.num_box_particles, wall_sampling=cfg.wall_sampling)
+           for e in eps]
     train_red = [red[i] for i in train_idx]
     val_red = [red[i] for i in val_idx]
     return {"episodes": eps, "ids": ids, "train_idx": train_idx, "val_idx": val_idx,
@@ -338,6 +358,7 @@ def train(
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
+        sched.gamma = gamma  # a changed --epochs changes the decay from here on
         gen.set_state(ckpt["generator"].cpu() if hasattr(ckpt["generator"], "cpu")
                       else ckpt["generator"])
         start_epoch, step = ckpt["epoch"], ckpt["step"]
@@ -353,6 +374,8 @@ def train(
                      "num_train_windows": len(train_w), "num_val_windows": len(val_w)},
         "dataset": dict(dataset_info or {}),
         "command_line": command_line,
+        "pca_quality": pca_quality(pca, [prep["episodes"][i] for i in prep["train_idx"]],
+                                   [prep["episodes"][i] for i in prep["val_idx"]]),
     }
     linear = LinearDynamics.fit(train_w, cfg.ridge)
     linear.save(out / "linear_baseline.npz")
@@ -362,8 +385,40 @@ def train(
     n = len(train_t)
     end_epoch = cfg.epochs if max_epochs is None else min(cfg.epochs, start_epoch + max_epochs)
     stopped_early = False
+    state = {"best": best, "best_epoch": best_epoch, "bad": bad, "step": step}
+
+    def evaluate_and_log(done: int, train_loss: float, lr: float) -> None:
+        """Validate after `done` epochs, keep the best model, log, checkpoint."""
+        gns.eval()
+        val_loss = _val_loss(gns, val_t, 4 * cfg.batch_size)
+        roll = rollout_rmse(model, val_roll)
+        if not math.isfinite(roll):
+            roll = math.inf
+        if roll < state["best"]:
+            state.update(best=roll, best_epoch=done, bad=0)
+            meta_extra["training"].update({"best_epoch": done, "best_val_rollout_rmse": roll,
+                                           "best_val_loss": val_loss, "step": state["step"]})
+            save_model(model, out, meta_extra)
+        elif done > 0:
+            state["bad"] += 1
+        rows.append({"epoch": done, "step": state["step"], "lr": lr, "train_loss": train_loss,
+                     "val_loss": val_loss, "val_rollout_rmse": roll,
+                     "best_val_rollout_rmse": state["best"],
+                     "elapsed_s": elapsed0 + time.perf_counter() - t0})
+        _write_log(out / LOG_FILE, rows)
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                    "torch_rng": torch.get_rng_state(), "epoch": done, "step": state["step"],
+                    "best": state["best"], "best_epoch": state["best_epoch"],
+                    "bad": state["bad"], "rows": rows, "config": cfg.to_dict(),
+                    "data_key": data_key}, ckpt_path)
+        bar.set_postfix(loss=f"{train_loss:.3g}", val=f"{val_loss:.3g}", rollout=f"{roll:.3g}")
+
     bar = tqdm(range(start_epoch, end_epoch), disable=not progress, desc="train",
                unit="epoch", initial=start_epoch, total=cfg.epochs)
+    if start_epoch == 0 and not rows:  # the untrained model: epoch 0 of the log
+        with torch.no_grad():
+            evaluate_and_log(0, _val_loss(gns, train_t, 4 * cfg.batch_size), cfg.lr)
     epoch = start_epoch
     for epoch in bar:
         gns.train()
@@ -379,43 +434,18 @@ def train(
                 torch.nn.utils.clip_grad_norm_(gns.parameters(), cfg.grad_clip)
             opt.step()
             losses.append(float(loss.detach()))
-            step += 1
+            state["step"] += 1
         lr = opt.param_groups[0]["lr"]
         sched.step()
         if (epoch + 1) % cfg.eval_every and epoch + 1 != end_epoch:
             continue
-        gns.eval()
-        val_loss = _val_loss(gns, val_t, 4 * cfg.batch_size)
-        roll = rollout_rmse(model, val_roll)
-        if not math.isfinite(roll):
-            roll = math.inf
-        improved = roll < best
-        if improved:
-            best, best_epoch, bad = roll, epoch + 1, 0
-            meta_extra["training"].update({"best_epoch": best_epoch,
-                                           "best_val_rollout_rmse": best,
-                                           "best_val_loss": val_loss, "step": step})
-            save_model(model, out, meta_extra)
-        else:
-            bad += 1
-        row = {"epoch": epoch + 1, "step": step, "lr": lr,
-               "train_loss": float(np.mean(losses)), "val_loss": val_loss,
-               "val_rollout_rmse": roll, "best_val_rollout_rmse": best,
-               "elapsed_s": elapsed0 + time.perf_counter() - t0}
-        rows.append(row)
-        _write_log(out / LOG_FILE, rows)
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "generator": gen.get_state(),
-                    "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "step": step,
-                    "best": best, "best_epoch": best_epoch, "bad": bad, "rows": rows,
-                    "config": cfg.to_dict(), "data_key": data_key}, ckpt_path)
-        bar.set_postfix(loss=f"{row['train_loss']:.3g}", val=f"{val_loss:.3g}",
-                        rollout=f"{roll:.3g}")
-        if bad >= cfg.patience:
+        evaluate_and_log(epoch + 1, float(np.mean(losses)), lr)
+        if state["bad"] >= cfg.patience:
             stopped_early = True
             break
     bar.close()
     plot_training(rows, out)
+    best, best_epoch = state["best"], state["best_epoch"]
     if best_epoch < 0:  # never evaluated (e.g. resumed at the end): save the current one
         save_model(model, out, meta_extra)
     from gran_model.model_io import load_model
@@ -425,7 +455,7 @@ def train(
         "model_id": best_model.model_id, "best_epoch": best_epoch,
         "best_val_rollout_rmse": best, "epochs_run": epoch + 1 - start_epoch,
         "stopped_early": stopped_early, "train_episodes": len(train_ids),
-        "val_episodes": len(val_ids)}, indent=1))
+        "val_episodes": len(val_ids), "pca_quality": meta_extra["pca_quality"]}, indent=1))
     epochs_done = int(rows[-1]["epoch"]) if rows else start_epoch
     return TrainResult(best_model, best_model.model_id, best_epoch, best, epochs_done,
                        stopped_early, rows, linear, train_ids, val_ids)

@@ -12,8 +12,9 @@ The rigid box particles are constant in the box frame, so they are not part of t
 (the paper's identity block); they are a fixed input of the GNN.
 
 Jacobians: A = dF/dX [n, n] and Bu = dF/du [n, 1]. The shift and box rows are written in
-closed form (paper eq. jacobian_matrix_x); the 2m GNN rows come from torch.func.jacrev
-(2m vector-Jacobian products), vmapped over the batch (e.g. a 90-step horizon).
+closed form (paper eq. jacobian_matrix_x); the 2m GNN rows come from 2m reverse-mode
+passes over the whole batch (e.g. a 90-step horizon), either with plain autograd on one
+batched forward pass (default, fastest on the CPU) or with torch.func.vmap(jacrev).
 """
 
 from __future__ import annotations
@@ -101,7 +102,7 @@ class LearnedModel(nn.Module):
         """Use the (subsampled) wall particles [n_w, 2] of another box as box particles."""
         from gran_model.data import subsample_walls
 
-        bp = subsample_walls(walls, self.config.num_box_particles)
+        bp = subsample_walls(walls, self.config.num_box_particles, self.config.wall_sampling)
         if bp.shape[0] != self.config.num_box_particles:
             raise ValueError(f"walls give {bp.shape[0]} particles, the model needs "
                              f"{self.config.num_box_particles}")
@@ -133,9 +134,10 @@ class LearnedModel(nn.Module):
         """Stacked-state transition X_{k+1} = F(X_k, u_k); see StackedTransition.step."""
         return self.transition.step(X, u)
 
-    def jacobians(self, X: Any, u: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def jacobians(self, X: Any, u: Any, method: str = "autograd"
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(X_next, A, Bu); see StackedTransition.jacobians."""
-        return self.transition.jacobians(X, u)
+        return self.transition.jacobians(X, u, method)
 
     @torch.no_grad()
     def rollout_reduced(self, z_init: Any, box: Any, u: Any,
@@ -230,12 +232,48 @@ class StackedTransition:
         X, u = self._check(X, u)
         return self._step(X, u)
 
-    def jacobians(self, X: Any, u: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _gnn_jacobian(self, X: torch.Tensor, u: torch.Tensor, method: str
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(z_next [B, 2m], dz/dX [B, 2m, n], dz/du [B, 2m, 1]) of the GNN rows."""
+        model = self.model
+        gns, bp = model.gns, model.box_particles
+        if method == "vmap":
+            def gnn_out(x: torch.Tensor, uu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                z_hist, box_hist = self.unstack(x[None])
+                z = gns(z_hist, box_hist, uu, bp).reshape(-1)
+                return z, z
+
+            jac = vmap(jacrev(gnn_out, argnums=(0, 1), has_aux=True))
+            with torch.no_grad():
+                (dz_dx, dz_du), z_next = jac(X.detach(), u.detach())
+            return z_next, dz_dx, dz_du
+        if method != "autograd":
+            raise ValueError(f"jacobian method must be 'autograd' or 'vmap', got {method!r}")
+        # one batched forward pass, then one reverse pass per output (the states of the
+        # batch are independent, so the gradient of the batch sum of output k holds every
+        # sample's row k)
+        with torch.enable_grad():
+            x = X.detach().clone().requires_grad_(True)
+            uu = u.detach().clone().requires_grad_(True)
+            z_hist, box_hist = self.unstack(x)
+            z = gns(z_hist, box_hist, uu[:, 0], bp).reshape(X.shape[0], -1)
+            rows_x, rows_u = [], []
+            for k in range(z.shape[1]):
+                gx, gu = torch.autograd.grad(z[:, k].sum(), (x, uu),
+                                             retain_graph=k + 1 < z.shape[1])
+                rows_x.append(gx)
+                rows_u.append(gu)
+        return z.detach(), torch.stack(rows_x, 1), torch.stack(rows_u, 1)
+
+    def jacobians(self, X: Any, u: Any, method: str = "autograd"
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Next states and Jacobians, batched (e.g. over a horizon).
 
         Args:
             X: [B, n] stacked states.
             u: [B, 1] controls.
+            method: "autograd" (one batched forward, 2m reverse passes; fastest on the
+                CPU) or "vmap" (torch.func.vmap over torch.func.jacrev); same result.
 
         Returns:
             X_next [B, n], A = dX_next/dX [B, n, n], Bu = dX_next/du [B, n, 1]
@@ -246,17 +284,7 @@ class StackedTransition:
         C, m = model.history, model.num_modes
         blk = 2 * m + 2
         n = self.state_dim
-        bp = model.box_particles
-        gns = model.gns
-
-        def gnn_out(x: torch.Tensor, uu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            z_hist, box_hist = self.unstack(x[None])
-            z = gns(z_hist, box_hist, uu, bp).reshape(-1)
-            return z, z
-
-        jac = vmap(jacrev(gnn_out, argnums=(0, 1), has_aux=True))
-        with torch.no_grad():
-            (dz_dx, dz_du), z_next = jac(X.detach(), u.detach())  # [B, 2m, n], [B, 2m, 1]
+        z_next, dz_dx, dz_du = self._gnn_jacobian(X, u, method)
         B = X.shape[0]
         dt = model.dt
         A = X.new_zeros(B, n, n)
@@ -271,8 +299,8 @@ class StackedTransition:
         Bu[:, C * blk: C * blk + 2 * m] = dz_du
         Bu[:, last, 0] = dt**2
         with torch.no_grad():
-            b = X[:, C * blk + 2 * m: C * blk + 2 * m + 2]
-            b_prev = X[:, (C - 1) * blk + 2 * m: (C - 1) * blk + 2 * m + 2]
+            b = X[:, last: last + 2]
+            b_prev = X[:, prev: prev + 2]
             b_next = 2.0 * b - b_prev
             b_next[:, 0] += u[:, 0] * dt**2
             X_next = torch.cat([X[:, blk:], z_next, b_next], dim=-1)

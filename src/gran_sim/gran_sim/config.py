@@ -14,9 +14,11 @@ rejects a configuration that cannot be stable before anything runs.
 
 Softened stiffness: real sand has E ~ 1e8 Pa (c_p ~ 300 m/s, substeps ~ 1e-5 s). Like the
 MPM references (Klar et al. 2016: 3.5e5 Pa; Haeri's silo: 1.5e5 Pa) we soften the grains to
-E = 2e5 Pa. The static strain of a 0.1 m layer is then rho g h / M = 0.6 % (M = P-wave
-modulus) and the elastic wave speed c_p = 12 m/s, so the CFL substep at the default
-resolution (dx = 8.9 mm) is 2.6e-4 s (64 substeps per 1/60 s frame).
+E = 2e5 Pa. The static strain at the bottom of the 0.1 m block is then rho g h / M = 0.6 %
+(M = K + 4G/3 = 2.7e5 Pa, the P-wave modulus) and the elastic wave speed c_p = 13 m/s, so
+the CFL substep at the default resolution (dx = 8.9 mm, cfl 0.4, velocity margin 3 m/s) is
+2.2e-4 s: 75 substeps per 1/60 s frame. The NGF fluidity limits (reaction 3.6e-4 s,
+diffusion 2.2e-2 s) do not bind at the defaults.
 """
 
 from __future__ import annotations
@@ -71,10 +73,13 @@ class NGFMaterial:
     """Dynamic nonlocal granular fluidity (Kamrin & Henann 2015), plane strain.
 
     Defaults: Haeri's sand (MPM-NGF `excav.py`: mu_s = 0.70, mu_2 = 0.9616, I_0 = 0.278,
-    A = 0.48, rho_s = 2583) with softened elasticity and a grain size enlarged to 3 mm
-    (Dunatunga's silo value) so that the cooperativity length A d is a visible fraction of
-    the grid cell. t0 is not fixed by any source; 2.5e-4 s lets the fluidity follow a
-    change of load within ~ t0/(mu - mu_s) = a few ms, far below the 1/60 s frame.
+    A = 0.48, rho_s = 2583) with softened elasticity and a coarse-sand grain size of 1 mm.
+    (The grain size sets the rate dependence mu = mu_s + b I, I = gamma_dot d / sqrt(p /
+    rho_s): with d = 3 mm the column-collapse runout drops by a third, below the published
+    band; the cooperativity length A d = 0.5 mm is well below the 8.9 mm default cell, so
+    the nonlocal term only matters at fine resolution.) t0 is not fixed by any source;
+    2.5e-4 s lets the fluidity follow a change of load within ~ t0/(mu - mu_s) = a few ms,
+    far below the 1/60 s frame.
     """
 
     E: float = 2.0e5            # Young's modulus of the (softened) skeleton [Pa]
@@ -86,7 +91,7 @@ class NGFMaterial:
     mu_2: float = 0.9616        # limiting friction ratio (43.9 deg) [-]
     I_0: float = 0.278          # inertial number scale [-]
     A: float = 0.48             # nonlocal amplitude [-]
-    d: float = 3.0e-3           # grain diameter [m]
+    d: float = 1.0e-3           # grain diameter [m]
     t0: float = 2.5e-4          # fluidity relaxation time [s]
     g_min: float = 1.0e-3       # floor of the fluidity (keeps growth possible) [1/s]
     g_init: float = 1.0         # fluidity of the spawned block [1/s]
@@ -152,9 +157,16 @@ class DPMaterial:
     """Drucker-Prager elastoplastic sand (Klar et al. 2016), plane strain, cohesionless.
 
     Return mapping in principal Hencky strain with the out-of-plane stretch tracked
-    (F_33 = 1 in total); the cone uses the 3D Mohr-Coulomb match
-    alpha = sqrt(2/3) 2 sin(phi) / (3 - sin(phi)). Stiffness is Klar's 3.537e5 Pa softened to
-    2e5 Pa like the NGF default so both materials run at the same substep.
+    (F_33 = 1 in total). The yield cone is |dev tau|_F <= 3 alpha p, i.e.
+    tau_bar / p <= 3 alpha / sqrt(2). Two matches of alpha to the friction angle phi:
+    - "plane_strain" (default): tau_bar / p <= tan(phi), alpha = sqrt(2) tan(phi) / 3: the
+      same convention as NGF's mu_s = tan(angle of repose) (an infinite slope in simple
+      shear with sigma_xx = sigma_yy, the mu(I) / Bagnold assumption), so DP with phi and
+      NGF with mu_s = tan(phi) have the same static yield surface.
+    - "klar3d": Klar et al.'s triaxial-compression match alpha = sqrt(2/3) 2 sin(phi) /
+      (3 - sin(phi)); in plane strain this is much stronger (35 deg behaves like 55 deg).
+    Stiffness is Klar's 3.537e5 Pa softened to 2e5 Pa like the NGF default so both
+    materials run at the same substep.
     """
 
     E: float = 2.0e5              # Young's modulus [Pa]
@@ -162,6 +174,7 @@ class DPMaterial:
     rho0: float = 1601.5          # bulk density [kg/m^3] (= 0.62 * 2583, as the NGF default)
     friction_angle_deg: float = 35.0  # internal friction angle phi [deg]
     volume_correction: bool = True    # Tampubolon 2017 log-volume correction
+    cone: str = "plane_strain"        # alpha match: "plane_strain" or "klar3d"
 
     def __post_init__(self) -> None:
         _check_range("dp.E", self.E, 1.0, 1e11, lo_open=True)
@@ -171,11 +184,16 @@ class DPMaterial:
         if not isinstance(self.volume_correction, bool):
             raise ConfigError(f"dp.volume_correction must be a bool, got "
                               f"{self.volume_correction!r}")
+        if self.cone not in ("plane_strain", "klar3d"):
+            raise ConfigError(f"dp.cone = {self.cone!r} is not allowed: choose "
+                              "'plane_strain' or 'klar3d'")
 
     @property
     def alpha(self) -> float:
-        """Drucker-Prager cone coefficient sqrt(2/3) 2 sin(phi) / (3 - sin(phi))."""
+        """Drucker-Prager cone coefficient alpha of the chosen match (see class doc)."""
         s = math.sin(math.radians(self.friction_angle_deg))
+        if self.cone == "plane_strain":
+            return math.sqrt(2.0) * math.tan(math.radians(self.friction_angle_deg)) / 3.0
         return math.sqrt(2.0 / 3.0) * 2.0 * s / (3.0 - s)
 
     @property
@@ -437,9 +455,10 @@ def substep_plan(cfg: SimConfig) -> SubstepPlan:
     if n > s.max_substeps:
         raise ConfigError(f"{n} substeps per frame needed (limit {binding} = {dt_max:.3e} s) "
                           f"exceeds solver.max_substeps = {s.max_substeps}")
-    for name, lim in limits.items():
-        if dt > lim * (1.0 + 1e-9):
-            raise ConfigError(f"substep dt = {dt:.3e} s breaks the stability limit {name} = "
-                              f"{lim:.3e} s: use at least "
-                              f"{math.ceil(s.frame_dt / lim)} substeps per frame")
+    broken = [f"{name} = {lim:.3e} s" for name, lim in limits.items()
+              if dt > lim * (1.0 + 1e-9)]
+    if broken:
+        raise ConfigError(f"substep dt = {dt:.3e} s breaks the stability limit(s) "
+                          f"{', '.join(broken)}: use at least "
+                          f"{math.ceil(s.frame_dt / dt_max)} substeps per frame")
     return SubstepPlan(dt=dt, substeps=n, limits=limits)

@@ -24,6 +24,7 @@ p = -tr(tau)/3; equivalent shear stress tau_bar = |dev tau| / sqrt(2); mu = tau_
 
 import taichi as ti
 
+
 @ti.func
 def kirchhoff(e, K: ti.template(), G: ti.template()):
     """Principal Kirchhoff stress [Pa] of principal Hencky strain e."""

@@ -15,13 +15,14 @@ and DDP use the finite-difference b_{k+1} = 2 b_k - b_{k-1} + a_k T^2, which the
 trajectory satisfies up to (a_k - a_{k-1}) T^2 / 2 per frame; frame positions are reported
 from the exact integration.)
 
-Determinism: the grid transfers accumulate in 64-bit fixed point (integer atomics, scale
-2^30 per particle mass and m/s), so the result does not depend on the order of the atomic
-additions: same config + seed => bitwise identical frames on a given backend, for any
-number of CPU threads.
+Determinism: the grid transfers accumulate in fixed point with integer atomics (mass
+resolution 6e-8 particle masses, momentum 1e-6 m/s per particle), so the result does not
+depend on the order of the atomic additions: same config + seed => bitwise identical
+frames on a given backend, for any number of CPU threads.
 
-Walls extend up to the top of the grid, `grid_margin` cells above `wall_height`; a particle
-that reaches it, ends further than one cell outside a wall or becomes NaN raises
+Walls extend up to the top of the grid (`grid_margin` - 2 >= 1 cells above `wall_height`);
+a particle that reaches it or ends further than one cell outside a wall (it is clamped
+back inside in any case), a NaN, or a particle speed breaking the CFL condition raises
 `SimulationError` naming the frame and the episode.
 """
 
@@ -37,7 +38,14 @@ from .config import ConfigError, SimConfig, elastic_moduli, substep_plan
 from .materials import dp_project, kirchhoff, ngf_update
 from .ti_backend import ensure_taichi
 
-FIXED_SCALE = float(2 ** 30)   # fixed-point scale of the grid accumulators
+# Fixed-point grid accumulators (integer atomics: order-independent, hence deterministic).
+# Mass: weight * 2^24 in the low 30 bits, the dense-particle (NGF) part in the bits above.
+# Momentum per particle mass: x and y, each weight * v * 2^20 as a signed 32-bit sum, packed
+# into one int64 (x + y * 2^32; valid while |sum w v| < 2048 m/s at a node).
+MASS_SCALE = float(2 ** 24)
+MASS_BITS = 30
+MOM_SCALE = float(2 ** 20)
+G_SCALE = float(2 ** 24)
 
 
 class SimulationError(RuntimeError):
@@ -167,6 +175,7 @@ class Simulator:
             raise ConfigError(f"box widths {widths.tolist()} must be finite and >= "
                               f"block_width = {sc.block_width} m")
         self.widths = widths
+        self.max_width = float(widths.max())
         plan = substep_plan(cfg)
         self.plan = plan
         self.n = sc.n_particles
@@ -176,12 +185,15 @@ class Simulator:
         self.substeps = plan.substeps
         m = cfg.solver.grid_margin
         w_max = float(widths.max())
-        self.nx = int(math.ceil(w_max / self.dx)) + 2 * m + 1
+        # Grid node (i, j) sits at box-frame position ((i - ox) dx, (j - oy) dx): the box
+        # centre and the floor are always on nodes, so results do not depend on the grid
+        # size (bitwise), only on the episode's own width.
+        self.ox = int(math.ceil(0.5 * w_max / self.dx)) + m
+        self.oy = m
+        self.nx = 2 * self.ox + 1
         self.ny = int(math.ceil(sc.wall_height / self.dx)) + 2 * m + 1
-        # box frame -> grid coordinates: X = x + origin
-        self.origin = np.array([0.5 * w_max + m * self.dx, m * self.dx])
-        self.floor_y = float(m * self.dx)
-        self.ceiling_y = float((self.ny - 1 - m) * self.dx)   # top of the walls on the grid
+        # highest particle position whose stencil stays on the grid (>= wall_height + dx)
+        self.ceiling_y = float((self.ny - 1 - m - 2) * self.dx)
         self.rho0 = cfg.rho0
         self.vol0 = sc.particle_volume
         self.mu_w = float(sc.wall_friction)
@@ -201,21 +213,34 @@ class Simulator:
             self.alpha = cfg.dp.alpha
             self.vol_corr = cfg.dp.volume_correction
         self._allocate()
-        lo = self.origin[0] - 0.5 * widths
-        hi = self.origin[0] + 0.5 * widths
-        self.wall_lo.from_numpy(lo.astype(np.float32))
-        self.wall_hi.from_numpy(hi.astype(np.float32))
+        self.set_widths(widths)
         self.frame_index = -1
         self.time = 0.0
         self.box_pos = np.zeros((batch, 2))
         self.box_vel = np.zeros((batch, 2))
         self.box_acc = np.zeros((batch, 2))
 
+    def set_widths(self, widths: Sequence[float]) -> None:
+        """Set the inner box widths [B] [m] (<= the largest width given at construction,
+        which sized the grid); takes effect for the next reset()."""
+        w = np.asarray(widths, dtype=np.float64).reshape(-1)
+        sc = self.cfg.scene
+        if w.shape[0] != self.batch:
+            raise ValueError(f"widths has {w.shape[0]} entries, batch is {self.batch}")
+        if (not np.all(np.isfinite(w)) or np.any(w < sc.block_width)
+                or np.any(w > self.max_width * (1 + 1e-12))):
+            raise ConfigError(f"box widths {w.tolist()} must lie in [block_width = "
+                              f"{sc.block_width}, grid width {self.max_width}] m")
+        self.widths = w
+        self.wall_lo.from_numpy((-0.5 * w).astype(np.float32))
+        self.wall_hi.from_numpy((0.5 * w).astype(np.float32))
+        self.frame_index = -1
+
     # ------------------------------------------------------------------ fields
     def _allocate(self) -> None:
         B, n, nx, ny = self.batch, self.n, self.nx, self.ny
         f32, i64 = ti.f32, ti.i64
-        self.x = ti.Vector.field(2, f32, shape=(B, n))       # grid coordinates [m]
+        self.x = ti.Vector.field(2, f32, shape=(B, n))       # position in box frame [m]
         self.v = ti.Vector.field(2, f32, shape=(B, n))       # velocity in box frame [m/s]
         self.C = ti.Matrix.field(2, 2, f32, shape=(B, n))    # affine velocity [1/s]
         self.Fe = ti.Matrix.field(2, 2, f32, shape=(B, n))   # in-plane elastic gradient
@@ -225,25 +250,24 @@ class Simulator:
         self.aux = ti.field(f32, shape=(B, n))   # NGF: fluidity g [1/s]; DP: log-volume corr.
         self.mu = ti.field(f32, shape=(B, n))    # NGF: stress ratio; DP: unused
         self.dense = ti.field(ti.i32, shape=(B, n))
-        self.gm = ti.field(i64, shape=(B, nx, ny))           # fixed-point mass (particles)
-        self.gp = ti.Vector.field(2, i64, shape=(B, nx, ny))  # fixed-point momentum / m_p
+        self.gm = ti.field(i64, shape=(B, nx, ny))   # packed fixed-point mass (all | dense)
+        self.gp = ti.field(i64, shape=(B, nx, ny))   # packed fixed-point momentum / m_p
         self.gv = ti.Vector.field(2, f32, shape=(B, nx, ny))  # grid velocity [m/s]
         if self.is_ngf:
-            self.gmd = ti.field(i64, shape=(B, nx, ny))      # mass of dense particles
             self.ggm = ti.field(i64, shape=(B, nx, ny))      # fluidity * dense mass
             self.gg = ti.field(f32, shape=(B, nx, ny))       # grid fluidity (-1: empty)
             self.glap = ti.field(f32, shape=(B, nx, ny))     # Laplacian of g
         self.body = ti.Vector.field(2, f32, shape=B)          # g - a_box [m/s^2]
-        self.wall_lo = ti.field(f32, shape=B)                 # grid x of the left wall [m]
-        self.wall_hi = ti.field(f32, shape=B)                 # grid x of the right wall [m]
+        self.wall_lo = ti.field(f32, shape=B)                 # box x of the left wall [m]
+        self.wall_hi = ti.field(f32, shape=B)                 # box x of the right wall [m]
         self.escaped = ti.field(ti.i32, shape=B)              # particles escaping this frame
 
     # ------------------------------------------------------------------ kernels
-    @ti.kernel
+    @ti.func
     def _p2g(self):
         for b, p in self.x:
             X = self.x[b, p] * self.inv_dx
-            base = ti.cast(X - 0.5, ti.i32)
+            base = ti.cast(ti.floor(X - 0.5), ti.i32)
             fx = X - ti.cast(base, ti.f32)
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
             affine = self.C[b, p] - self.stress_coef * self.tau[b, p]
@@ -257,27 +281,39 @@ class Simulator:
                 dpos = (ti.Vector([i, j], ti.f32) - fx) * self.dx
                 weight = w[i][0] * w[j][1]
                 mom = weight * (vp + affine @ dpos)
-                I0, I1 = base[0] + i, base[1] + j
-                wi = ti.cast(ti.round(weight * FIXED_SCALE), ti.i64)
-                self.gm[b, I0, I1] += wi
-                self.gp[b, I0, I1] += ti.cast(ti.round(mom * FIXED_SCALE), ti.i64)
+                I0, I1 = base[0] + self.ox + i, base[1] + self.oy + j
+                wi = ti.cast(ti.round(weight * MASS_SCALE), ti.i64)
+                mq = ti.cast(ti.round(mom * MOM_SCALE), ti.i64)
+                self.gp[b, I0, I1] += mq[0] + mq[1] * ti.i64(4294967296)
                 if ti.static(self.is_ngf):
                     if is_dense:
-                        self.gmd[b, I0, I1] += wi
-                        self.ggm[b, I0, I1] += ti.cast(ti.round(weight * gval * FIXED_SCALE),
+                        self.gm[b, I0, I1] += wi + wi * ti.i64(1 << MASS_BITS)
+                        self.ggm[b, I0, I1] += ti.cast(ti.round(weight * gval * G_SCALE),
                                                        ti.i64)
+                    else:
+                        self.gm[b, I0, I1] += wi
+                else:
+                    self.gm[b, I0, I1] += wi
 
-    @ti.kernel
+    @ti.func
     def _grid(self):
         for b, i, j in self.gm:
-            mi = self.gm[b, i, j]
+            packed_m = self.gm[b, i, j]
+            mi = packed_m & ti.i64((1 << MASS_BITS) - 1)
             v = ti.Vector([0.0, 0.0])
             if mi > 0:
-                v = ti.cast(ti.cast(self.gp[b, i, j], ti.f64) / ti.cast(mi, ti.f64), ti.f32)
+                packed = self.gp[b, i, j]
+                lo = packed & ti.i64(4294967295)
+                if lo >= ti.i64(2147483648):
+                    lo -= ti.i64(4294967296)
+                hi = (packed - lo) // ti.i64(4294967296)
+                inv_m = MASS_SCALE / (MOM_SCALE * ti.cast(mi, ti.f64))
+                v = ti.Vector([ti.cast(ti.cast(lo, ti.f64) * inv_m, ti.f32),
+                               ti.cast(ti.cast(hi, ti.f64) * inv_m, ti.f32)])
                 v += self.dt * self.body[b]
-                X = i * self.dx
-                Y = j * self.dx
-                if Y <= self.floor_y + 1e-4 * self.dx:
+                X = (i - self.ox) * self.dx
+                Y = (j - self.oy) * self.dx
+                if Y <= 1e-4 * self.dx:
                     v = _collide(v, ti.Vector([0.0, 1.0]), self.mu_w)
                 if X <= self.wall_lo[b]:
                     v = _collide(v, ti.Vector([1.0, 0.0]), self.mu_w)
@@ -285,18 +321,17 @@ class Simulator:
                     v = _collide(v, ti.Vector([-1.0, 0.0]), self.mu_w)
             self.gv[b, i, j] = v
             self.gm[b, i, j] = 0
-            self.gp[b, i, j] = ti.Vector([0, 0], ti.i64)
+            self.gp[b, i, j] = 0
             if ti.static(self.is_ngf):
-                md = self.gmd[b, i, j]
+                md = packed_m >> ti.i64(MASS_BITS)
                 gval = -1.0
                 if md > 0:
-                    gval = ti.cast(ti.cast(self.ggm[b, i, j], ti.f64)
+                    gval = ti.cast(ti.cast(self.ggm[b, i, j], ti.f64) * (MASS_SCALE / G_SCALE)
                                    / ti.cast(md, ti.f64), ti.f32)
                 self.gg[b, i, j] = gval
-                self.gmd[b, i, j] = 0
                 self.ggm[b, i, j] = 0
 
-    @ti.kernel
+    @ti.func
     def _laplacian(self):
         for b, i, j in self.gg:
             c = self.gg[b, i, j]
@@ -315,11 +350,11 @@ class Simulator:
                 lap = (s - 4.0 * c) * self.inv_dx ** 2
             self.glap[b, i, j] = lap
 
-    @ti.kernel
+    @ti.func
     def _g2p(self):
         for b, p in self.x:
             X = self.x[b, p] * self.inv_dx
-            base = ti.cast(X - 0.5, ti.i32)
+            base = ti.cast(ti.floor(X - 0.5), ti.i32)
             fx = X - ti.cast(base, ti.f32)
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
             new_v = ti.Vector([0.0, 0.0])
@@ -328,18 +363,19 @@ class Simulator:
             for i, j in ti.static(ti.ndrange(3, 3)):
                 dpos = ti.Vector([i, j], ti.f32) - fx
                 weight = w[i][0] * w[j][1]
-                gv = self.gv[b, base[0] + i, base[1] + j]
+                I0, I1 = base[0] + self.ox + i, base[1] + self.oy + j
+                gv = self.gv[b, I0, I1]
                 new_v += weight * gv
                 new_C += (4.0 * self.inv_dx * weight) * gv.outer_product(dpos)
                 if ti.static(self.is_ngf):
-                    lap_g += weight * self.glap[b, base[0] + i, base[1] + j]
+                    lap_g += weight * self.glap[b, I0, I1]
             self.v[b, p] = new_v
             self.C[b, p] = new_C
             # ---- advection and clamping to the box
             xn = self.x[b, p] + self.dt * new_v
             lo = self.wall_lo[b] + 1e-4 * self.dx
             hi = self.wall_hi[b] - 1e-4 * self.dx
-            fl = self.floor_y + 1e-4 * self.dx
+            fl = 1e-4 * self.dx
             out = ((xn[0] < lo - self.dx) | (xn[0] > hi + self.dx) | (xn[1] < fl - self.dx)
                    | (xn[1] > self.ceiling_y))
             if out:
@@ -391,6 +427,23 @@ class Simulator:
             self.tau[b, p] = U @ T @ U.transpose()
 
     @ti.kernel
+    def _substep(self):
+        """One substep of every episode: the four stages as top-level (parallel) loops."""
+        self._p2g()
+        self._grid()
+        if ti.static(self.is_ngf):
+            self._laplacian()
+        self._g2p()
+
+    @ti.kernel
+    def _p2g_only(self):
+        self._p2g()
+
+    @ti.kernel
+    def _grid_only(self):
+        self._grid()
+
+    @ti.kernel
     def _init_state(self, g0: ti.f32):
         for b, p in self.x:
             self.v[b, p] = ti.Vector([0.0, 0.0])
@@ -428,9 +481,9 @@ class Simulator:
             half = 0.5 * self.widths[:, None]
             if (np.any(pos[..., 0] < -half) or np.any(pos[..., 0] > half)
                     or np.any(pos[..., 1] < 0.0)
-                    or np.any(pos[..., 1] > self.ceiling_y - self.floor_y)):
+                    or np.any(pos[..., 1] > self.ceiling_y)):
                 raise ValueError("initial positions must lie inside the box")
-        self.x.from_numpy((pos + self.origin).astype(np.float32))
+        self.x.from_numpy(pos.astype(np.float32))
         self._init_state(float(self.cfg.ngf.g_init) if self.is_ngf else 0.0)
         self.frame_index = 0
         self.time = 0.0
@@ -455,11 +508,7 @@ class Simulator:
         self.body.from_numpy(body.astype(np.float32))
         self.escaped.fill(0)
         for _ in range(self.substeps):
-            self._p2g()
-            self._grid()
-            if self.is_ngf:
-                self._laplacian()
-            self._g2p()
+            self._substep()
         T = self.cfg.solver.frame_dt
         acc = np.stack([a, np.zeros(self.batch)], axis=1)
         self.box_pos = self.box_pos + self.box_vel * T + 0.5 * acc * T * T
@@ -490,7 +539,7 @@ class Simulator:
                 f"condition (c_p + v) dt <= dx; raise solver.velocity_margin")
 
     def _frame(self) -> Frame:
-        pos = self.x.to_numpy().astype(np.float64) - self.origin
+        pos = self.x.to_numpy().astype(np.float64)
         vel = self.v.to_numpy().astype(np.float64)
         stress = self.stress() if self.with_stress else None
         one = self.batch == 1
@@ -509,6 +558,18 @@ class Simulator:
         Je = np.linalg.det(Fe) * self.fe33.to_numpy().astype(np.float64)
         sig = tau / Je[..., None, None]
         return np.stack([sig[..., 0, 0], sig[..., 1, 1], sig[..., 0, 1]], axis=-1)
+
+    def grid_mass(self) -> np.ndarray:
+        """Total mass on the grid after a P2G of the current state [B] [kg per m depth].
+
+        Diagnostic (mass conservation of the transfer): runs P2G, sums the fixed-point mass
+        and clears the grid again; particle state is unchanged.
+        """
+        self._p2g_only()
+        packed = self.gm.to_numpy()
+        total = (packed & ((1 << MASS_BITS) - 1)).sum(axis=(1, 2)).astype(np.float64)
+        self._grid_only()
+        return total / MASS_SCALE * self.rho0 * self.vol0
 
     def fluidity(self) -> np.ndarray:
         """NGF fluidity per particle [B, n] [1/s] (DP: raises)."""

@@ -1,0 +1,170 @@
+"""Benchmark of the learned model on the CPU.
+
+Measures (median of --repeat runs):
+* a 90-frame open-loop GNN rollout, batch 1 (LearnedModel.rollout_reduced and the stacked
+  StackedTransition.rollout);
+* the Jacobians (A [90, n, n], Bu [90, n, 1]) over a 90-step horizon, one batched call,
+  float32 and float64;
+* training throughput (samples/s: forward + backward + Adam step, batch --batch with noise).
+With --sim it also imports gran_sim lazily and times one default simulator episode in the
+same run (reset + F-1 steps) for the speed-up factor.
+
+Usage:
+  PYTHONPATH=src/gran_common:src/gran_sim:src/gran_model .venv/bin/python bench/bench_model.py
+      [--model MODEL_DIR] [--threads 1] [--repeat 3] [--sim] [--json OUT.json]
+Without --model an untrained model of the default size (m = 8, C = 5, n_b = 8, latent 64,
+M = 3, MLPs 2 x 64) is built on synthetic data (timings do not depend on the weights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+
+def _median_time(fn: Callable[[], object], repeat: int) -> float:
+    fn()  # warm-up (first call allocates, vmap traces)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def build_default_model(latent: int, mp_steps: int, box_particles: int):  # noqa: ANN201
+    from gran_model.data import make_windows, reduce_episode
+    from gran_model.features import compute_stats
+    from gran_model.gnn import GNS
+    from gran_model.pca import fit_pca
+    from gran_model.synthetic import make_synthetic_episodes
+    from gran_model.training import TrainConfig
+    from gran_model.transition import LearnedModel
+
+    eps = make_synthetic_episodes(num_episodes=4, num_particles=200, hidden_modes=5,
+                                  frames=96, nonlinear=1.0, seed=0)
+    pca = fit_pca([e.positions for e in eps], num_modes=8)
+    red = [reduce_episode(e, pca, box_particles) for e in eps]
+    w = make_windows(red, 5)
+    stats = compute_stats(w, [r.box_particles for r in red], 1 / 60)
+    cfg = TrainConfig(latent=latent, mlp_hidden=latent, mp_steps=mp_steps,
+                      num_box_particles=box_particles).gns_config(8, 1 / 60)
+    torch.manual_seed(0)
+    model = LearnedModel(GNS(cfg, stats), pca, red[0].box_particles)
+    return model.eval(), red, w
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=None, help="trained model directory (default: untrained)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--horizon", type=int, default=90)
+    p.add_argument("--batch", type=int, default=64, help="training batch size")
+    p.add_argument("--latent", type=int, default=64)
+    p.add_argument("--mp-steps", type=int, default=3)
+    p.add_argument("--box-particles", type=int, default=8)
+    p.add_argument("--sim", action="store_true", help="also time one gran_sim episode")
+    p.add_argument("--json", default=None, help="write the results as JSON")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    model, red, w = build_default_model(a.latent, a.mp_steps, a.box_particles)
+    if a.model:
+        from gran_model.model_io import load_model
+
+        model = load_model(a.model)
+        from gran_model.data import make_windows, reduce_episode
+        from gran_model.synthetic import make_synthetic_episodes
+
+        eps = make_synthetic_episodes(num_episodes=2, num_particles=model.pca.num_particles,
+                                      hidden_modes=5, frames=96, seed=0)
+        red = [reduce_episode(e, model.pca, model.config.num_box_particles) for e in eps]
+        w = make_windows(red, model.history)
+    C, H = model.history, a.horizon
+    ep = red[0]
+    res: dict[str, object] = {"threads": a.threads, "horizon": H, "config":
+                              model.config.to_dict(), "state_dim": model.state_dim,
+                              "parameters": sum(p.numel() for p in model.parameters())}
+    box = np.concatenate([ep.box, np.repeat(ep.box[-1:], max(0, C + 1 + H - ep.num_frames), 0)])
+    acc = np.zeros(C + H)
+    acc[: ep.accel.shape[0]] = ep.accel[: C + H]
+    res["rollout_reduced_s"] = _median_time(
+        lambda: model.rollout_reduced(ep.z[: C + 1], box[: C + 1 + H], acc), a.repeat)
+    X0 = model.transition.stacked_state(ep.z[: C + 1], ep.box[: C + 1])
+    U = torch.as_tensor(acc[C: C + H, None], dtype=torch.float32)
+    res["rollout_stacked_s"] = _median_time(lambda: model.transition.rollout(X0, U), a.repeat)
+    Xs = model.transition.rollout(X0, U)[:-1]
+    res["jacobians_float32_s"] = _median_time(lambda: model.jacobians(Xs, U), a.repeat)
+    m64 = model.double()
+    res["jacobians_float64_s"] = _median_time(lambda: m64.jacobians(Xs.double(), U.double()),
+                                              a.repeat)
+    model = m64.float()
+    # training throughput
+    from gran_model.training import _loss
+
+    gns = model.gns
+    opt = torch.optim.Adam(gns.parameters(), lr=1e-4)
+    S = len(w)
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, S, size=a.batch)
+    zt = torch.as_tensor(w.z_hist[idx], dtype=torch.float32)
+    bt = torch.as_tensor(w.box_hist[idx], dtype=torch.float32)
+    ut = torch.as_tensor(w.u[idx], dtype=torch.float32)
+    nt = torch.as_tensor(w.z_next[idx], dtype=torch.float32)
+    bp = model.box_particles.expand(a.batch, -1, -1)
+
+    def train_step() -> None:
+        loss = _loss(gns, zt, bt, ut, nt, bp, 0.1, None)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    steps = 10
+    t = _median_time(lambda: [train_step() for _ in range(steps)], a.repeat)
+    res["train_samples_per_s"] = steps * a.batch / t
+    if a.sim:
+        res.update(bench_sim(H, C))
+        if "sim_episode_s" in res:
+            res["rollout_speedup_vs_sim"] = res["sim_episode_s"] / res["rollout_reduced_s"]
+    for k, v in res.items():
+        if k != "config":
+            print(f"{k:28s} {v:.4g}" if isinstance(v, float) else f"{k:28s} {v}")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(res, fh, indent=1)
+    return 0
+
+
+def bench_sim(horizon: int, history: int) -> dict[str, object]:
+    """Time one default gran_sim episode (reset + C + horizon steps); lazy import."""
+    try:
+        import gran_sim
+    except ImportError as exc:
+        print(f"--sim: gran_sim not importable ({exc})", file=sys.stderr)
+        return {"sim_error": str(exc)}
+    SimConfig = getattr(gran_sim, "SimConfig", None)
+    Simulator = getattr(gran_sim, "Simulator", None)
+    if SimConfig is None or Simulator is None:
+        return {"sim_error": "gran_sim does not export SimConfig and Simulator"}
+    sim = Simulator(SimConfig(), arch="cpu")
+    sim.reset(0)
+    steps = history + horizon
+    accel = np.zeros(steps)
+    t = np.arange(horizon) / 60.0
+    accel[history:] = 0.01 * (2 * np.pi * 2.0) ** 2 * np.sin(2 * np.pi * 2.0 * t)
+    t0 = time.perf_counter()
+    sim.reset(1)
+    for a_x in accel:
+        sim.step(float(a_x))
+    return {"sim_episode_s": time.perf_counter() - t0, "sim_steps": steps}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,14 @@
+# Defaults of `ros2 run gran_ddp ddp_node` (pass with --ros-args --params-file).
+ddp_node:
+  ros__parameters:
+    model_dir: ""          # required, e.g. models/reference
+    device: cpu
+    mode: feedback         # open_loop | feedback | mpc
+    horizon: 90            # N
+    max_iterations: 40     # iLQR cap of a full plan
+    mpc_iterations: 5      # iLQR cap of one MPC re-plan
+    replan_interval: 10    # MPC re-plan period [steps]
+    u_max: 8.0             # [m/s^2] control bound
+    state_timeout: 1.5     # [s] then the safe command is sent
+    brake_time: 0.25       # [s] safe command a = -v / brake_time
+    target: ""             # plan at start-up toward this target ('' : wait for a goal)

@@ -1,0 +1,129 @@
+"""Closed-loop execution of a plan on measured subspace states (pure; wrapped by ddp_node).
+
+Keeps the projected states by step, stacks X_k from frames k-C..k, and for every step of
+the plan's range returns the command of gran_ddp.execution.PlanExecutor (open_loop,
+feedback, or mpc with a warm-started re-plan every `replan_interval` steps from the measured
+state). A step whose C+1 frames are incomplete gets the safe command with the reason.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from gran_ddp.execution import Command, ExecutionMode, PlanExecutor, StoredPlan
+from gran_ddp.ilqr import ILQRResult
+from gran_ddp.planner import PlannerConfig, plan
+from gran_ddp.targets import Target
+
+
+@dataclass
+class ReplanInfo:
+    step: int
+    iterations: int
+    cost: float
+    seconds: float
+
+
+class ClosedLoopController:
+    def __init__(self, model: object, cfg: PlannerConfig, mode: str = "feedback",
+                 replan_interval: int = 10, brake_time: float = 0.25) -> None:
+        from gran_ddp.granular_system import GranularSystem
+        self.model = model
+        self.cfg = cfg
+        self.layout = GranularSystem(model).layout
+        self.dt = float(model.dt)
+        self.executor = PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max,
+                                     u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
+                                     brake_time=brake_time, replan_interval=replan_interval)
+        self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.target: Target | None = None
+        self.start_step = 0
+        self.end_step = -1            # last step with a planned command
+        self.commanded: set[int] = set()
+        self.replans: list[ReplanInfo] = []
+
+    @property
+    def mode(self) -> ExecutionMode:
+        return self.executor.mode
+
+    def set_mode(self, mode: str) -> None:
+        self.executor.mode = ExecutionMode(mode)
+
+    @property
+    def engaged(self) -> bool:
+        return self.executor.plan is not None
+
+    def install(self, result: ILQRResult, start_step: int, target: Target) -> None:
+        """Install a plan whose X_bar[0] stacks frames start_step-C..start_step."""
+        self.executor.set_plan(StoredPlan.from_result(result, start_step))
+        self.target = target
+        self.start_step = start_step
+        self.end_step = start_step + result.horizon - 1
+        self.commanded.clear()
+        self.replans.clear()
+
+    def disengage(self) -> None:
+        self.executor.clear_plan()
+
+    def reset_states(self) -> None:
+        self.states.clear()
+        self.commanded.clear()
+
+    def add_state(self, step: int, z: np.ndarray, box: np.ndarray) -> None:
+        if step == 0:
+            self.reset_states()
+        self.states[step] = (np.asarray(z, float), np.asarray(box, float))
+        for old in [s for s in self.states if s < step - 4 * (self.layout.history + 1)]:
+            del self.states[old]
+
+    def stacked(self, step: int) -> np.ndarray | None:
+        C = self.layout.history
+        frames = [self.states.get(j) for j in range(step - C, step + 1)]
+        if step - C < 0 or any(f is None for f in frames):
+            return None
+        return self.layout.stack(np.stack([f[0] for f in frames]),
+                                 np.stack([f[1] for f in frames]))
+
+    def wants(self, step: int) -> bool:
+        """True if `step` is in the plan's range and not commanded yet."""
+        return self.engaged and self.start_step <= step <= self.end_step \
+            and step not in self.commanded
+
+    def command(self, step: int) -> Command:
+        """Command of `step` (call when wants(step)); re-plans first in MPC mode."""
+        X = self.stacked(step)
+        if X is None:
+            cmd = self.executor.safe_command(step, None, f"frames {step - self.layout.history}"
+                                             f"..{step} are not all projected")
+        else:
+            if (self.mode is ExecutionMode.MPC and step > self.start_step
+                    and self.executor.due_for_replan(step)):
+                self._replan(step, X)
+            cmd = self.executor.command(step, X)
+        self.commanded.add(step)
+        return cmd
+
+    def safe(self, step: int, reason: str) -> Command:
+        X = self.stacked(step - 1)
+        if X is not None:  # brake using the newest known velocity
+            cmd = self.executor.safe_command(step, X, reason)
+        else:
+            cmd = self.executor.safe_command(step, None, reason)
+        self.commanded.add(step)
+        return cmd
+
+    def _replan(self, step: int, X: np.ndarray) -> None:
+        remaining = self.end_step - step + 1
+        if remaining < 2 or self.target is None:
+            return
+        U0 = self.executor.warm_start(step, remaining)
+        t0 = time.perf_counter()
+        result, _, _ = plan(self.model, self.target, self.cfg, x0=X, U0=U0,
+                            max_iterations=self.cfg.mpc_iterations)
+        end = self.end_step
+        self.executor.set_plan(StoredPlan.from_result(result, step))
+        self.end_step = end
+        self.replans.append(ReplanInfo(step, result.iterations, result.cost,
+                                       time.perf_counter() - t0))

@@ -1,0 +1,219 @@
+"""`ros2 run gran_ddp ddp_node`: plans toward a target on request and closes the loop.
+
+Action /gran/plan_to_target (gran_msgs/PlanToTarget): plan with iLQR on the learned model
+toward a preset or file target (feedback: the cost of every iteration), publish the plan on
+/gran/plan (latched), and execute it. Execution: on every /gran/subspace_state of a planned
+step k, stack frames k-C..k and publish /gran/box_command with
+u_k = u_bar_k + K_k (X_k - X_bar_k) (feedback, default), u_bar_k (open_loop), or the same on a
+plan re-optimised every `replan_interval` steps (mpc); clipped to +-u_max. If the state of
+the next step is missing for `state_timeout` seconds, the safe (braking) command is sent and
+a warning logged. Goals with a bad target or model are refused with the reason.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+from gran_common.node_params import ParamSpec, declare, help_text
+
+SPECS = [
+    ParamSpec("model_dir", "", "model directory (required)"),
+    ParamSpec("device", "cpu", "torch device (cpu default)", choices=("cpu", "cuda")),
+    ParamSpec("mode", "feedback", "default execution mode",
+              choices=("open_loop", "feedback", "mpc")),
+    ParamSpec("horizon", 90, "N, control steps of a plan", 1, 10_000),
+    ParamSpec("max_iterations", 40, "iLQR iteration cap of a full plan", 0, 10_000),
+    ParamSpec("mpc_iterations", 5, "iteration cap of one MPC re-plan", 0, 1000),
+    ParamSpec("replan_interval", 10, "MPC: re-plan every this many steps", 1, 10_000),
+    ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
+    ParamSpec("state_timeout", 1.5, "[s] wait for the next state before the safe command",
+              0.01, 3600.0),
+    ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
+    ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),
+]
+
+
+def main(args: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.action import ActionServer, GoalResponse
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from rclpy.utilities import remove_ros_args
+
+    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
+    if "-h" in argv or "--help" in argv:
+        print(help_text("gran_ddp ddp_node", __doc__.strip().splitlines()[0], SPECS))
+        return 0
+
+    from gran_msgs.action import PlanToTarget
+    from gran_msgs.msg import BoxCommand, Plan, SubspaceState
+
+    from gran_common import topics
+    from gran_common.conversions import qos
+    from gran_model.conversions import subspace_from_msg
+    from gran_model.model_io import ModelLoadError, load_model
+
+    from .controller import ClosedLoopController
+    from .conversions import command_msg, plan_msg
+    from .planner import PlannerConfig, plan
+    from .targets import TargetError, load_target
+
+    class DDPNode(Node):
+        def __init__(self) -> None:
+            super().__init__("ddp_node")
+            self.p = declare(self, SPECS)
+            if not self.p["model_dir"]:
+                raise ValueError("parameter model_dir is required")
+            self.models = {}
+            self.model = self.get_model(self.p["model_dir"])
+            self.cfg = PlannerConfig(horizon=self.p["horizon"],
+                                     max_iterations=self.p["max_iterations"],
+                                     mpc_iterations=self.p["mpc_iterations"],
+                                     u_max=self.p["u_max"])
+            self.ctrl = self.make_controller(self.model, self.p["mode"])
+            self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,
+                                                 qos(topics.BOX_COMMAND))
+            self.pub_plan = self.create_publisher(Plan, topics.PLAN, qos(topics.PLAN))
+            self.create_subscription(SubspaceState, topics.SUBSPACE_STATE, self.on_state,
+                                     qos(topics.SUBSPACE_STATE, 100))
+            ActionServer(self, PlanToTarget, topics.PLAN_ACTION, self.execute,
+                         goal_callback=self.on_goal)
+            self.last_state_time = None
+            self.last_step = -1
+            self.create_timer(0.05, self.watchdog)
+            if self.p["target"]:
+                ok, why = self.make_plan(self.p["target"], self.model, self.p["mode"],
+                                         self.cfg)
+                if not ok:
+                    raise ValueError(why)
+
+        def get_model(self, path: str):
+            if path not in self.models:
+                self.models[path] = load_model(path, device=self.p["device"])
+            return self.models[path]
+
+        def make_controller(self, model, mode: str) -> ClosedLoopController:
+            return ClosedLoopController(model, self.cfg, mode=mode,
+                                        replan_interval=self.p["replan_interval"],
+                                        brake_time=self.p["brake_time"])
+
+        # -- planning ------------------------------------------------------------------
+        def on_goal(self, goal) -> GoalResponse:
+            why = self.check_goal(goal)
+            if why:
+                self.get_logger().warn(f"refused plan goal: {why}")
+                return GoalResponse.REJECT
+            return GoalResponse.ACCEPT
+
+        def check_goal(self, goal) -> str:
+            try:
+                model = self.get_model(goal.model_dir or self.p["model_dir"])
+                load_target(goal.target).check(model.pca.num_particles)
+            except (ModelLoadError, TargetError, ValueError) as err:
+                return str(err)
+            if goal.mode not in (0, 1, 2):
+                return f"mode {goal.mode} is not one of 0 (open_loop), 1 (feedback), 2 (mpc)"
+            return ""
+
+        def make_plan(self, target_spec, model, mode, cfg, feedback=None) -> tuple[bool, str]:
+            target = load_target(target_spec)
+            target.check(model.pca.num_particles)
+            t0 = time.perf_counter()
+            result, system, _ = plan(model, target, cfg, callback=feedback)
+            ctrl = self.make_controller(model, mode) if model is not self.model \
+                else self.ctrl
+            ctrl.cfg = cfg
+            ctrl.set_mode(mode)
+            ctrl.install(result, model.history, target)
+            self.ctrl, self.model = ctrl, model
+            self.plan_result = result
+            msg = plan_msg(result, system.layout, model.history, target.name, model.model_id,
+                           cfg.u_max, self.get_clock().now().nanoseconds)
+            self.pub_plan.publish(msg)
+            self.last_plan_msg = msg
+            why = (f"planned toward {target.name}: {result.iterations} iterations, cost "
+                   f"{result.cost_history[0]:.4g} -> {result.cost:.4g} ({result.termination}) "
+                   f"in {time.perf_counter() - t0:.2f} s; mode {mode}")
+            self.get_logger().info(why)
+            return True, why
+
+        def execute(self, handle):
+            goal = handle.request
+            mode = {0: "open_loop", 1: "feedback", 2: "mpc"}[goal.mode]
+            cfg = PlannerConfig(horizon=goal.horizon or self.cfg.horizon,
+                                max_iterations=goal.max_iterations or self.cfg.max_iterations,
+                                mpc_iterations=self.cfg.mpc_iterations, u_max=self.cfg.u_max)
+
+            def feedback(it, cost, mu, alpha):
+                fb = PlanToTarget.Feedback(iteration=it, cost=float(cost),
+                                           regularization=float(mu), step_size=float(alpha))
+                handle.publish_feedback(fb)
+
+            res = PlanToTarget.Result()
+            try:
+                ok, why = self.make_plan(goal.target, self.get_model(goal.model_dir or
+                                                                     self.p["model_dir"]),
+                                         mode, cfg, feedback)
+            except (ModelLoadError, TargetError, ValueError, RuntimeError) as err:
+                handle.abort()
+                res.success, res.message = False, str(err)
+                return res
+            handle.succeed()
+            res.success, res.message, res.plan = ok, why, self.last_plan_msg
+            return res
+
+        # -- closed loop ---------------------------------------------------------------
+        def on_state(self, msg: SubspaceState) -> None:
+            try:
+                step, z, box = subspace_from_msg(msg)
+            except ValueError as why:
+                self.get_logger().warn(f"dropped subspace state: {why}")
+                return
+            self.ctrl.add_state(step, z, box)
+            self.last_state_time = time.monotonic()
+            self.last_step = step
+            if self.ctrl.wants(step):
+                cmd = self.ctrl.command(step)
+                if cmd.source == "safe":
+                    self.get_logger().warn(f"safe command for step {step}: {cmd.reason}")
+                self.publish(cmd)
+                if step == self.ctrl.end_step:
+                    self.get_logger().info(f"plan executed up to step {step}")
+
+        def publish(self, cmd) -> None:
+            plan = self.ctrl.executor.plan
+            i = None if plan is None else self.ctrl.executor.plan_index(cmd.step)
+            nominal = None if i is None else plan.X[i]
+            self.pub_cmd.publish(command_msg(cmd, self.ctrl.mode.value,
+                                             self.model.dt, nominal))
+
+        def watchdog(self) -> None:
+            nxt = self.last_step + 1
+            if (self.last_state_time is None or not self.ctrl.wants(nxt)
+                    or time.monotonic() - self.last_state_time < self.p["state_timeout"]):
+                return
+            cmd = self.ctrl.safe(nxt, f"no subspace state for step {nxt} within "
+                                      f"{self.p['state_timeout']:.2f} s")
+            self.get_logger().warn(f"safe command for step {nxt}: {cmd.reason}")
+            self.publish(cmd)
+            self.last_state_time = time.monotonic()
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = DDPNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ModelLoadError, TargetError, ValueError) as err:
+        print(f"ddp_node: {err}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""Planning toward a target with iLQR on the learned model (pure; used by the CLI and node).
+
+Initial state X_0: the stacked projection of the target's initial frames 0..C (box at
+(0.5, 0)), or a measured stacked state. Goal X_g: the projected target shape in every frame
+block (only the newest frame's reduced coordinates carry weight, see gran_ddp.costs).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from gran_ddp.costs import CostWeights, build_cost
+from gran_ddp.granular_system import GranularSystem
+from gran_ddp.ilqr import ILQROptions, ILQRResult, solve
+from gran_ddp.targets import Target, TargetError
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Horizon, bounds, solver limits and cost weights (units in gran_ddp.costs)."""
+
+    horizon: int = 90                 # N control steps
+    max_iterations: int = 40          # iLQR iteration cap of a full plan
+    mpc_iterations: int = 5           # iteration cap of one MPC re-plan
+    u_max: float = 8.0                # [m/s^2] |u| bound (box-constrained DDP)
+    rel_cost_tol: float = 1e-4        # stop when the relative cost change is below
+    weights: CostWeights = field(default_factory=CostWeights)
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.max_iterations < 0 or self.mpc_iterations < 0:
+            raise ValueError(f"horizon {self.horizon} must be >= 1 and iteration caps >= 0")
+        if not self.u_max > 0:
+            raise ValueError(f"u_max = {self.u_max} must be > 0")
+
+
+def initial_state(model: object, target: Target) -> np.ndarray:
+    """X_0 [n]: stacked projection of the target's initial frames (raises if absent)."""
+    if target.initial_positions is None or target.initial_box is None:
+        raise TargetError(f"target {target.name!r} has no initial frames: pass a measured "
+                          "initial state")
+    C1 = model.history + 1
+    if target.initial_positions.shape[0] != C1:
+        raise TargetError(f"target {target.name!r} has {target.initial_positions.shape[0]} "
+                          f"initial frames; the model needs C+1 = {C1}")
+    target.check(model.pca.num_particles)
+    system = GranularSystem(model)
+    z = model.pca.project(target.initial_positions)
+    return system.layout.stack(z, target.initial_box)
+
+
+def goal_state(model: object, target: Target, x0: np.ndarray) -> np.ndarray:
+    """X_g [n]: target reduced coordinates in every frame, box blocks copied from x0."""
+    target.check(model.pca.num_particles)
+    system = GranularSystem(model)
+    L = system.layout
+    z = model.pca.project(target.positions)
+    _, box = L.unstack(x0)
+    return L.stack(np.broadcast_to(z, (L.num_frames,) + z.shape), box)
+
+
+def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | None = None,
+         U0: np.ndarray | None = None, max_iterations: int | None = None,
+         callback: Callable[[int, float, float, float], bool | None] | None = None
+         ) -> tuple[ILQRResult, GranularSystem, np.ndarray]:
+    """Plan N = cfg.horizon (or len(U0)) steps from x0 (default: the target's initial
+    frames). Returns (result, system, X_goal)."""
+    system = GranularSystem(model)
+    x0 = initial_state(model, target) if x0 is None else np.asarray(x0, dtype=np.float64)
+    if x0.shape != (system.state_dim,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 must be a finite [{system.state_dim}] stacked state, got "
+                         f"{x0.shape}")
+    X_goal = goal_state(model, target, x0)
+    N = cfg.horizon if U0 is None else len(U0)
+    U0 = np.zeros((N, 1)) if U0 is None else np.asarray(U0, dtype=np.float64).reshape(N, 1)
+    cost, w_change = build_cost(system.layout, cfg.weights, X_goal, system.dt, x0=x0)
+    opts = ILQROptions(max_iterations=cfg.max_iterations if max_iterations is None
+                       else max_iterations, rel_cost_tol=cfg.rel_cost_tol,
+                       u_lower=-cfg.u_max, u_upper=cfg.u_max, control_change_weight=w_change,
+                       callback=callback)
+    result = solve(system, cost, x0, np.clip(U0, -cfg.u_max, cfg.u_max), opts)
+    return result, system, X_goal
+
+
+def with_overrides(cfg: PlannerConfig, **weights: float) -> PlannerConfig:
+    """Copy of cfg with some CostWeights fields replaced."""
+    return replace(cfg, weights=replace(cfg.weights, **weights))

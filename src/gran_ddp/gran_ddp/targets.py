@@ -1,0 +1,127 @@
+"""Target shapes for the planner: files, presets, and their projection into the subspace.
+
+A target is a sand shape the simulator itself produced from a held-out box motion (so it is
+reachable), stored as an .npz with:
+
+  positions          [n, 2]        target particle positions A (box frame, m)
+  initial_positions  [C+1, n, 2]   frames 0..C of the episode it starts from (m)
+  initial_box        [C+1, 2]      box bottom centre of those frames (world, m)
+  reference_accels   [N]           the held-out commands of steps C..C+N-1 (m/s^2)
+  box_width          []            inner box width (m)
+  meta_json          []            JSON: name, description, seed, material, SimConfig dict
+
+User targets need only `positions` (and then plan from the preset's initial frames or a
+measured state); the particle count must match the model's PCA.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+PRESET_DIR = Path(__file__).resolve().parent / "targets"
+PRESETS = ("example1", "example2")
+
+
+class TargetError(ValueError):
+    """A target that cannot be used (the message says why)."""
+
+
+@dataclass
+class Target:
+    name: str
+    positions: np.ndarray
+    initial_positions: np.ndarray | None = None
+    initial_box: np.ndarray | None = None
+    reference_accels: np.ndarray | None = None
+    box_width: float = 0.0
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_particles(self) -> int:
+        return int(self.positions.shape[0])
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        arrays = {"positions": self.positions, "box_width": np.float64(self.box_width),
+                  "meta_json": np.array(json.dumps({"name": self.name, **self.meta}))}
+        for key in ("initial_positions", "initial_box", "reference_accels"):
+            if getattr(self, key) is not None:
+                arrays[key] = np.asarray(getattr(self, key), dtype=np.float64)
+        np.savez_compressed(path, **arrays)
+        return path
+
+    def check(self, num_particles: int) -> None:
+        """Raise TargetError unless the target fits a model with `num_particles`."""
+        if self.num_particles != num_particles:
+            raise TargetError(f"target {self.name!r} has {self.num_particles} particles; the "
+                              f"model's PCA needs {num_particles}")
+
+
+def load_target(spec: str | Path) -> Target:
+    """Load a preset by name ("example1", "example2") or a target .npz file."""
+    spec = str(spec)
+    path = PRESET_DIR / f"{spec}.npz" if spec in PRESETS else Path(spec)
+    if not path.is_file():
+        raise TargetError(f"target {spec!r} is neither a preset {list(PRESETS)} nor an "
+                          "existing .npz file")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except (OSError, ValueError) as err:
+        raise TargetError(f"target file {path} cannot be read: {err}") from err
+    if "positions" not in data:
+        raise TargetError(f"target file {path} has no 'positions' array")
+    pos = np.asarray(data["positions"], dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 2 or not np.all(np.isfinite(pos)):
+        raise TargetError(f"target positions must be finite [n, 2], got {pos.shape}")
+    meta = json.loads(str(data["meta_json"])) if "meta_json" in data else {}
+    ip = data.get("initial_positions")
+    ib = data.get("initial_box")
+    if ip is not None and (ip.ndim != 3 or ip.shape[1:] != pos.shape or ib is None
+                           or ib.shape != (ip.shape[0], 2)):
+        raise TargetError(f"target {path}: initial_positions {ip.shape} / initial_box "
+                          f"{None if ib is None else ib.shape} do not match positions "
+                          f"{pos.shape}")
+    return Target(name=meta.pop("name", path.stem), positions=pos, initial_positions=ip,
+                  initial_box=ib, reference_accels=data.get("reference_accels"),
+                  box_width=float(data.get("box_width", 0.0)), meta=meta)
+
+
+def preset_motion(name: str, steps: int, dt: float) -> np.ndarray:
+    """Held-out box accelerations [steps] (m/s^2) of a preset (commands of the controlled
+    steps). Both are a slow push to +x followed by a stop that leaves the box at rest; neither
+    is a sinusoid of the training design. `dt` is accepted for the signature's sake: the
+    profiles are defined in frames.
+
+    example1 (steep slope): +1.2 m/s^2 for 30 frames, then a hard stop, -9 m/s^2 for 4
+      frames: the sand is thrown against the right wall and stays piled there.
+    example2 (mild slope): +0.9 m/s^2 for 30 frames, then a soft stop, -3 m/s^2 for 9 frames.
+    """
+    profiles = {"example1": (1.2, 30, -9.0, 4), "example2": (0.9, 30, -3.0, 9)}
+    if name not in profiles:
+        raise TargetError(f"no preset motion {name!r}: choose one of {list(PRESETS)}")
+    a1, n1, a2, n2 = profiles[name]
+    if n1 + n2 > steps:
+        raise TargetError(f"preset {name} needs {n1 + n2} steps, got {steps}")
+    acc = np.zeros(steps)
+    acc[:n1], acc[n1:n1 + n2] = a1, a2
+    return acc
+
+
+def make_target(name: str, accels: np.ndarray, cfg: object, seed: int = 0,
+                width: float | None = None, description: str = "") -> Target:
+    """Simulate one episode with `accels` (controlled steps) and return its final frame as a
+    target (gran_sim is imported lazily: only target generation needs the simulator)."""
+    from gran_sim.episodes import run_episodes
+    C1 = cfg.settle_frames
+    full = np.concatenate([np.zeros(C1 - 1), np.asarray(accels, dtype=np.float64)])
+    w = cfg.scene.box_width if width is None else width
+    ep = run_episodes(cfg, full[None], [seed], widths=[w], batch_size=1)[0]
+    return Target(name=name, positions=ep.positions[-1], initial_positions=ep.positions[:C1],
+                  initial_box=ep.box_pos[:C1], reference_accels=np.asarray(accels, float),
+                  box_width=float(w),
+                  meta={"description": description, "seed": seed, "material": cfg.material,
+                        "config": cfg.to_dict(), "final_box": ep.box_pos[-1].tolist()})

@@ -1,0 +1,63 @@
+"""`ros2 run gran_ddp make_targets`: simulate the preset targets (held-out box motions).
+
+Writes <out>/example1.npz (steep slope) and <out>/example2.npz (mild slope) and a PNG of
+each; the committed presets live in gran_ddp/targets/ and were made with the defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gran_ddp.targets import PRESET_DIR, PRESETS, make_target, preset_motion
+
+DESCRIPTIONS = {"example1": "steep slope: slow push to +x, hard stop",
+                "example2": "mild slope: slow push to +x, soft stop"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="make_targets", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default=str(PRESET_DIR), help="output directory")
+    parser.add_argument("--material", default="ngf", choices=["ngf", "dp"])
+    parser.add_argument("--n-particles", type=int, default=1000)
+    parser.add_argument("--box-width", type=float, default=0.40, help="[m]")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--only", choices=PRESETS, help="make one preset only")
+    args = parser.parse_args(argv)
+    from gran_sim.config import SimConfig
+    cfg = SimConfig().replace(material=args.material).with_overrides(
+        scene={"n_particles": args.n_particles, "box_width": args.box_width})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in [args.only] if args.only else PRESETS:
+        acc = preset_motion(name, cfg.controlled_steps, cfg.solver.frame_dt)
+        tgt = make_target(name, acc, cfg, seed=args.seed, width=args.box_width,
+                          description=DESCRIPTIONS[name])
+        path = tgt.save(out / f"{name}.npz")
+        _plot(tgt, out / f"{name}.png")
+        print(f"{name}: {path} ({tgt.num_particles} particles, final box "
+              f"{tgt.meta['final_box']})")
+    return 0
+
+
+def _plot(tgt, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.scatter(tgt.initial_positions[0, :, 0], tgt.initial_positions[0, :, 1], s=2,
+               c="0.7", label="initial")
+    ax.scatter(tgt.positions[:, 0], tgt.positions[:, 1], s=2, c="tab:purple", label="target")
+    w = tgt.box_width / 2
+    ax.plot([-w, -w, w, w], [0.25, 0, 0, 0.25], "k-", lw=1)
+    ax.set_aspect("equal")
+    ax.set_title(f"{tgt.name}: {tgt.meta.get('description', '')}", fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""`ros2 run gran_model model_node`: projects every simulator cloud into the PCA subspace
+and predicts the next subspace state with the learned model.
+
+Subscribes /gran/cloud, /gran/box_state, /gran/box_command, /gran/walls; publishes
+/gran/subspace_state (projection of frame k with its reconstruction error) and
+/gran/subspace_prediction (model prediction of frame k+1 from frames k-C..k and the command
+of step k), so that model error is visible online and in bags. Bad clouds (wrong point count,
+NaN, wrong frame) are dropped with a logged reason.
+"""
+from __future__ import annotations
+
+import sys
+
+from gran_common.node_params import ParamSpec, declare, help_text
+
+SPECS = [
+    ParamSpec("model_dir", "", "model directory (state_dict + metadata.json); required"),
+    ParamSpec("device", "cpu", "torch device (cpu default; cuda only when asked)",
+              choices=("cpu", "cuda")),
+    ParamSpec("frame_id", "box", "frame_id the clouds must carry"),
+    ParamSpec("use_walls_topic", True, "take the box particles from /gran/walls (the box "
+              "width of the running episode)"),
+]
+
+
+def main(args: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from rclpy.utilities import remove_ros_args
+
+    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
+    if "-h" in argv or "--help" in argv:
+        print(help_text("gran_model model_node", __doc__.strip().splitlines()[0], SPECS))
+        return 0
+
+    from gran_msgs.msg import BoxCommand, BoxState, SubspaceState
+    from sensor_msgs.msg import PointCloud2
+
+    from gran_common import topics
+    from gran_common.cloud import CloudError
+    from gran_common.conversions import cloud_positions, qos
+    from gran_common.timing import stamp_to_step
+
+    from .conversions import subspace_msg
+    from .model_io import ModelLoadError, load_model
+    from .online import BadCloud, OnlineProjector
+
+    class ModelNode(Node):
+        def __init__(self) -> None:
+            super().__init__("model_node")
+            self.p = declare(self, SPECS)
+            if not self.p["model_dir"]:
+                raise ValueError("parameter model_dir is required")
+            self.model = load_model(self.p["model_dir"], device=self.p["device"])
+            self.online = OnlineProjector(self.model, expected_frame=self.p["frame_id"])
+            self.dt = self.model.dt
+            self.pub_state = self.create_publisher(SubspaceState, topics.SUBSPACE_STATE,
+                                                   qos(topics.SUBSPACE_STATE))
+            self.pub_pred = self.create_publisher(SubspaceState, topics.SUBSPACE_PREDICTION,
+                                                  qos(topics.SUBSPACE_PREDICTION))
+            self.create_subscription(PointCloud2, topics.CLOUD, self.on_cloud,
+                                     qos(topics.CLOUD, 100))
+            self.create_subscription(BoxState, topics.BOX_STATE, self.on_box,
+                                     qos(topics.BOX_STATE, 100))
+            self.create_subscription(BoxCommand, topics.BOX_COMMAND, self.on_command,
+                                     qos(topics.BOX_COMMAND, 100))
+            if self.p["use_walls_topic"]:
+                self.create_subscription(PointCloud2, topics.WALLS, self.on_walls,
+                                         qos(topics.WALLS))
+            self.dropped = 0
+            self.get_logger().info(
+                f"model {self.model.model_id}: {self.model.num_modes} modes, C = "
+                f"{self.model.history}, {self.model.pca.num_particles} particles")
+
+        def publish_states(self, states) -> None:
+            for s in states:
+                self.pub_state.publish(subspace_msg(s.step, s.z, s.box, s.rmse,
+                                                    s.num_particles, False,
+                                                    self.model.model_id, self.dt))
+            self.predict()
+
+        def predict(self) -> None:
+            for step, z, box in self.online.ready_predictions():
+                self.pub_pred.publish(subspace_msg(step, z, box, float("nan"),
+                                                   self.model.pca.num_particles, True,
+                                                   self.model.model_id, self.dt))
+
+        def on_cloud(self, msg: PointCloud2) -> None:
+            try:
+                step = stamp_to_step(msg.header.stamp.sec, msg.header.stamp.nanosec, self.dt)
+                pos = cloud_positions(msg)
+                self.publish_states(self.online.add_cloud(step, pos, msg.header.frame_id))
+            except (BadCloud, CloudError, ValueError) as why:
+                self.dropped += 1
+                self.get_logger().warn(f"dropped cloud: {why}")
+
+        def on_box(self, msg: BoxState) -> None:
+            try:
+                self.publish_states(self.online.add_box(int(msg.step), [msg.x, msg.y]))
+            except (BadCloud, ValueError) as why:
+                self.get_logger().warn(f"dropped box state: {why}")
+
+        def on_command(self, msg: BoxCommand) -> None:
+            self.online.add_command(int(msg.step), float(msg.accel_x))
+            try:
+                self.predict()
+            except (ValueError, RuntimeError) as why:
+                self.get_logger().warn(f"prediction for step {msg.step + 1} failed: {why}")
+
+        def on_walls(self, msg: PointCloud2) -> None:
+            try:
+                self.model.set_walls(cloud_positions(msg))
+            except (CloudError, ValueError) as why:
+                self.get_logger().warn(f"ignored /gran/walls: {why}")
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ModelNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ModelLoadError, ValueError) as err:
+        print(f"model_node: {err}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""`ros2 run gran_sim generate_dataset`: simulate a design of scripted episodes into bags.
+
+Examples:
+  ros2 run gran_sim generate_dataset --out data/default              # the paper's 324
+  ros2 run gran_sim generate_dataset --out data/small --design small --workers 2
+  ros2 run gran_sim generate_dataset --out data/x --set scene.n_particles=500
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .config import SimConfig
+from .design import DESIGNS, get_design
+
+
+def parse_overrides(items: list[str]) -> dict[str, dict]:
+    """["scene.n_particles=500", ...] -> {"scene": {"n_particles": 500}} (values as JSON)."""
+    sections: dict[str, dict] = {}
+    for item in items:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. "
+                             "scene.n_particles=500")
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        sections.setdefault(section, {})[name] = parsed
+    return sections
+
+
+def build_config(material: str, overrides: list[str]) -> SimConfig:
+    cfg = SimConfig().replace(material=material)
+    sections = parse_overrides(overrides)
+    top = sections.pop("sim", {})
+    if top:
+        cfg = cfg.replace(**top)
+    return cfg.with_overrides(**sections) if sections else cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="generate_dataset", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, help="dataset directory (created/resumed)")
+    parser.add_argument("--design", default="default", choices=sorted(DESIGNS),
+                        help="episode design: default (324, the paper's), medium (48), small (8)")
+    parser.add_argument("--material", default="ngf", choices=["ngf", "dp"])
+    parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--batch-size", type=int, default=8,
+                        help="episodes advanced together in one simulator (kernel launch)")
+    parser.add_argument("--arch", default="cpu", help="taichi backend (cpu default, cuda...)")
+    parser.add_argument("--limit", type=int, default=0, help="only the first N episodes")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a config value, e.g. scene.n_particles=500")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    from tqdm import tqdm
+
+    from .dataset import generate
+    try:
+        cfg = build_config(args.material, args.set)
+        specs = get_design(args.design)
+        if args.limit:
+            specs = specs[:args.limit]
+    except (ValueError, TypeError) as err:
+        parser.error(str(err))
+    bar = tqdm(total=len(specs), unit="ep", disable=args.no_progress, desc="episodes")
+
+    def progress(done: int, total: int) -> None:
+        bar.n = done
+        bar.refresh()
+
+    try:
+        summary = generate(args.out, specs, cfg, args.design, workers=args.workers,
+                           batch_size=args.batch_size, arch=args.arch, progress=progress,
+                           command=" ".join(["generate_dataset", *(argv or sys.argv[1:])]))
+    except KeyboardInterrupt:
+        bar.close()
+        print("interrupted: finished episodes are kept; run again to resume", file=sys.stderr)
+        return 130
+    bar.close()
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

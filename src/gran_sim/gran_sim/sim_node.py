@@ -1,0 +1,278 @@
+"""`ros2 run gran_sim sim_node`: the MPM simulator as the "real plant".
+
+Publishes every frame the particle cloud (/gran/cloud), the box state (/gran/box_state) and
+/clock; once per episode /gran/episode_info and /gran/walls (latched). Applies box
+acceleration commands (/gran/box_command) in lock-step (default) or plays a given sequence
+(free_run). Service /gran/sim/reset restores the initial state. See gran_sim.lockstep for the
+protocol and docs/ARCHITECTURE.md for topics and frames.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gran_common.node_params import ParamSpec, declare, help_text
+
+SPECS = [
+    ParamSpec("material", "ngf", "constitutive model", choices=("ngf", "dp")),
+    ParamSpec("n_particles", 1000, "sand particles", 16, 2_000_000),
+    ParamSpec("box_width", 0.40, "inner box width [m]", 0.05, 5.0),
+    ParamSpec("seed", 0, "random seed of the particle sampling", 0, 2**31 - 1),
+    ParamSpec("arch", "cpu", "taichi backend (cpu default; cuda only when asked)",
+              choices=("cpu", "cuda", "gpu", "vulkan", "metal")),
+    ParamSpec("mode", "lockstep", "lockstep: wait for the command of every step; "
+              "free_run: play accel_file", choices=("lockstep", "free_run")),
+    ParamSpec("command_timeout", 2.0, "[s] wait for a step's command before the safe hold",
+              0.01, 3600.0),
+    ParamSpec("max_accel", 20.0, "[m/s^2] commands with a larger |a| are rejected", 0.1, 1e3),
+    ParamSpec("brake_time", 0.25, "[s] time constant of the safe braking command", 0.01, 100.0),
+    ParamSpec("settle_frames", 6, "uncontrolled leading frames (C+1)", 1, 1000),
+    ParamSpec("controlled_steps", 90, "controlled steps N of an episode", 1, 100_000),
+    ParamSpec("autostart", True, "start the episode at launch (else wait for a reset)"),
+    ParamSpec("start_subscribers", 0, "autostart waits until /gran/box_state has this many "
+              "subscribers (so that no frame is published before the loop is connected)",
+              0, 100),
+    ParamSpec("accel_file", "", "free_run: accelerations of the controlled steps (.npy, "
+              ".csv/.txt one per line, .json list, or a bag directory with /gran/box_command)"),
+    ParamSpec("free_run_rate", 60.0, "free_run: frames per second (0: as fast as possible)",
+              0.0, 1e4),
+    ParamSpec("exit_on_done", False, "shut the node down when the episode ends"),
+    ParamSpec("config_json", "", 'JSON overrides of the SimConfig, e.g. {"scene": '
+              '{"block_height": 0.12}}'),
+    ParamSpec("episode_id", "", "name of the episode (default: sim-<seed>-<time>)"),
+]
+
+
+def load_accels(path: str, settle_frames: int) -> dict[int, float]:
+    """Accelerations {step: a} from a file or bag; a plain list covers steps C, C+1, ..."""
+    p = Path(path)
+    if p.is_dir():
+        from gran_common.bagio import read_messages
+        out = {int(m.step): float(m.accel_x)
+               for _, _, _, m in read_messages(p, ["/gran/box_command"])}
+        if not out:
+            raise ValueError(f"bag {p} has no /gran/box_command messages")
+        return out
+    if not p.is_file():
+        raise ValueError(f"accel_file {path!r} does not exist")
+    if p.suffix == ".npy":
+        seq = np.load(p).astype(float).reshape(-1)
+    elif p.suffix == ".json":
+        seq = np.asarray(json.loads(p.read_text()), dtype=float).reshape(-1)
+    else:
+        seq = np.loadtxt(p, dtype=float, ndmin=1).reshape(-1)
+    if not np.all(np.isfinite(seq)):
+        raise ValueError(f"accel_file {path!r} holds non-finite values")
+    return {settle_frames - 1 + i: float(a) for i, a in enumerate(seq)}
+
+
+def main(args: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from rclpy.utilities import remove_ros_args
+
+    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
+    if "-h" in argv or "--help" in argv:
+        print(help_text("gran_sim sim_node", __doc__.strip().splitlines()[0], SPECS))
+        return 0
+
+    from gran_msgs.msg import BoxCommand, BoxState, EpisodeInfo
+    from gran_msgs.srv import ResetSim
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import PointCloud2
+
+    from gran_common import topics
+    from gran_common.conversions import clock_msg, qos
+
+    from .config import ConfigError, SimConfig
+    from .conversions import episode_info_msg, frame_messages, walls_msg
+    from .lockstep import CommandRejected, LockStep, LockStepConfig
+    from .solver import SimulationError, Simulator
+
+    class SimNode(Node):
+        def __init__(self) -> None:
+            super().__init__("sim_node")
+            self.p = declare(self, SPECS)
+            cfg = SimConfig().replace(material=self.p["material"],
+                                      settle_frames=self.p["settle_frames"],
+                                      controlled_steps=self.p["controlled_steps"])
+            cfg = cfg.with_overrides(scene={"n_particles": self.p["n_particles"],
+                                            "box_width": self.p["box_width"]},
+                                     solver={"arch": self.p["arch"]})
+            if self.p["config_json"]:
+                cfg = cfg.with_overrides(**json.loads(self.p["config_json"]))
+            self.cfg = cfg
+            self.lock = LockStep(LockStepConfig(
+                settle_frames=cfg.settle_frames, num_frames=cfg.num_frames,
+                timeout=self.p["command_timeout"], max_accel=self.p["max_accel"],
+                brake_time=self.p["brake_time"]))
+            self.accels: dict[int, float] = {}
+            if self.p["mode"] == "free_run":
+                if not self.p["accel_file"]:
+                    raise ValueError("mode free_run needs the parameter accel_file")
+                self.accels = load_accels(self.p["accel_file"], cfg.settle_frames)
+            self.pub_cloud = self.create_publisher(PointCloud2, topics.CLOUD, qos(topics.CLOUD))
+            self.pub_state = self.create_publisher(BoxState, topics.BOX_STATE,
+                                                   qos(topics.BOX_STATE))
+            self.pub_clock = self.create_publisher(Clock, topics.CLOCK, qos(topics.CLOCK))
+            self.pub_info = self.create_publisher(EpisodeInfo, topics.EPISODE_INFO,
+                                                  qos(topics.EPISODE_INFO))
+            self.pub_walls = self.create_publisher(PointCloud2, topics.WALLS, qos(topics.WALLS))
+            self.create_subscription(BoxCommand, topics.BOX_COMMAND, self.on_command,
+                                     qos(topics.BOX_COMMAND))
+            self.create_service(ResetSim, topics.RESET_SERVICE, self.on_reset)
+            self.sim: Simulator | None = None
+            self.width = cfg.scene.box_width
+            self.seed = self.p["seed"]
+            self.running = False
+            self.done = False
+            self.frame = None
+            self.last_free_run = 0.0
+            period = 0.005
+            if self.p["mode"] == "free_run" and self.p["free_run_rate"] > 0:
+                period = min(period, 1.0 / self.p["free_run_rate"])
+            self.create_timer(period, self.tick)
+            self.reset_episode(self.seed, self.width, start=self.p["autostart"])
+
+        # -- episode control ------------------------------------------------------------
+        def reset_episode(self, seed: int, width: float, start: bool) -> str:
+            if self.sim is None or width > self.sim.max_width + 1e-12:
+                self.sim = Simulator(self.cfg, arch=self.p["arch"], batch=1, widths=[width])
+            else:
+                self.sim.set_widths([width])
+            self.width, self.seed = width, seed
+            self.lock.reset()
+            self.done = False
+            self.episode_id = self.p["episode_id"] or f"sim-{seed}-{int(time.time())}"
+            self.frame = self.sim.reset(seed)
+            self.pub_info.publish(episode_info_msg(self.episode_id, self.cfg, width, seed))
+            self.pub_walls.publish(walls_msg(self.sim.wall_particles()))
+            self.running = False
+            self.pending_start = start
+            if start and self.p["start_subscribers"] == 0:
+                self.start()
+            self.get_logger().info(
+                f"episode {self.episode_id}: {self.cfg.material}, {self.cfg.scene.n_particles} "
+                f"particles, width {width:.3f} m, {self.sim.substeps} substeps/frame, mode "
+                f"{self.p['mode']}, {'starting' if start else 'idle until reset(start=true)'}")
+            return self.episode_id
+
+        def start(self) -> None:
+            """Start stepping the episode: publish frame 0 and let tick() advance."""
+            self.pending_start = False
+            self.running = True
+            self.publish_frame()
+
+        def publish_frame(self) -> None:
+            cloud, state, t = frame_messages(self.frame, self.cfg.solver.frame_dt, self.width,
+                                             self.cfg.scene.wall_height)
+            self.pub_clock.publish(clock_msg(t))
+            self.pub_cloud.publish(cloud)
+            self.pub_state.publish(state)
+
+        def advance(self, accel: float, safe: bool = False) -> None:
+            try:
+                self.frame = self.sim.step(accel)
+            except SimulationError as err:
+                self.get_logger().error(f"simulation stopped: {err}")
+                self.running, self.done = False, True
+                return
+            self.lock.advanced(safe=safe)
+            self.publish_frame()
+            if self.lock.finished:
+                self.running, self.done = False, True
+                self.get_logger().info(
+                    f"episode {self.episode_id} finished at frame {self.lock.step} "
+                    f"({self.lock.safe_holds} safe holds)")
+                if self.p["exit_on_done"]:
+                    raise SystemExit(0)
+
+        # -- callbacks ----------------------------------------------------------------
+        def tick(self) -> None:
+            if not self.running:
+                if (self.pending_start and self.pub_state.get_subscription_count()
+                        >= self.p["start_subscribers"]):
+                    self.start()
+                return
+            if self.p["mode"] == "free_run":
+                rate = self.p["free_run_rate"]
+                now = time.monotonic()
+                if rate > 0 and now - self.last_free_run < 1.0 / rate:
+                    return
+                self.last_free_run = now
+                self.advance(self.accels.get(self.lock.step, 0.0)
+                             if self.lock.needs_command() else 0.0)
+                return
+            if not self.lock.needs_command():
+                self.advance(0.0)
+            elif self.lock.timed_out(time.monotonic()):
+                a = self.lock.safe_command(float(self.frame.box_vel[0]))
+                self.get_logger().warn(
+                    f"no valid command for step {self.lock.step} within "
+                    f"{self.lock.cfg.timeout:.2f} s: holding the safe command a = {a:.3f} "
+                    "m/s^2 (braking)")
+                self.advance(a, safe=True)
+
+        def on_command(self, msg: BoxCommand) -> None:
+            if self.p["mode"] == "free_run":
+                self.get_logger().warn(f"free_run mode: ignoring command for step {msg.step}",
+                                       throttle_duration_sec=5.0)
+                return
+            if not self.running:
+                self.get_logger().warn(f"rejected command for step {msg.step}: no episode "
+                                       "running", throttle_duration_sec=2.0)
+                return
+            try:
+                a = self.lock.check(int(msg.step), float(msg.accel_x))
+            except CommandRejected as why:
+                self.get_logger().warn(f"rejected command: {why}")
+                return
+            self.advance(a)
+
+        def on_reset(self, req: ResetSim.Request, resp: ResetSim.Response) -> ResetSim.Response:
+            seed = int(req.seed) or self.seed
+            width = float(req.box_width) or self.width
+            if not math.isfinite(width) or width < self.cfg.scene.block_width or width > 5.0:
+                resp.success = False
+                resp.message = (f"box_width {width} m is not allowed: must be in "
+                                f"[{self.cfg.scene.block_width}, 5.0]")
+                return resp
+            try:
+                resp.episode_id = self.reset_episode(seed, width, start=False)
+                if req.start:
+                    self.start()
+            except (ConfigError, ValueError) as err:
+                resp.success, resp.message = False, str(err)
+                return resp
+            resp.success = True
+            resp.num_particles = self.cfg.scene.n_particles
+            resp.message = f"reset: seed {seed}, width {width:.3f} m, start={bool(req.start)}"
+            return resp
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as done:
+        return int(done.code or 0)
+    except (ConfigError, ValueError) as err:
+        print(f"sim_node: configuration error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
