@@ -3,7 +3,8 @@
 Publishes every frame the particle cloud (/gran/cloud), the box state (/gran/box_state) and
 /clock; once per episode /gran/episode_info and /gran/walls (latched). Applies box
 acceleration commands (/gran/box_command) in lock-step (default) or plays a given sequence
-(free_run). Service /gran/sim/reset restores the initial state. See gran_sim.lockstep for the
+(free_run, which publishes each applied command on /gran/box_command with mode SCRIPTED).
+Service /gran/sim/reset restores the initial state. See gran_sim.lockstep for the
 protocol and docs/ARCHITECTURE.md for topics and frames.
 """
 from __future__ import annotations
@@ -88,7 +89,8 @@ def main(args: list[str] | None = None) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from gran_common import topics
-    from gran_common.conversions import clock_msg, qos
+    from gran_common.conversions import clock_msg, header, qos
+    from gran_common.timing import step_to_ns
 
     from .config import ConfigError, SimConfig
     from .conversions import episode_info_msg, frame_messages, walls_msg
@@ -126,6 +128,8 @@ def main(args: list[str] | None = None) -> int:
             self.pub_walls = self.create_publisher(PointCloud2, topics.WALLS, qos(topics.WALLS))
             self.create_subscription(BoxCommand, topics.BOX_COMMAND, self.on_command,
                                      qos(topics.BOX_COMMAND))
+            self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,
+                                                 qos(topics.BOX_COMMAND))
             self.create_service(ResetSim, topics.RESET_SERVICE, self.on_reset)
             self.sim: Simulator | None = None
             self.width = cfg.scene.box_width
@@ -206,8 +210,14 @@ def main(args: list[str] | None = None) -> int:
                 if rate > 0 and now - self.last_free_run < 1.0 / rate:
                     return
                 self.last_free_run = now
-                self.advance(self.accels.get(self.lock.step, 0.0)
-                             if self.lock.needs_command() else 0.0)
+                a = self.accels.get(self.lock.step, 0.0) if self.lock.needs_command() else 0.0
+                # the applied command is published like a controller's (as in dataset bags)
+                self.pub_cmd.publish(BoxCommand(
+                    header=header(step_to_ns(self.lock.step, self.cfg.solver.frame_dt),
+                                  topics.FRAME_WORLD),
+                    step=self.lock.step, accel_x=a, feedforward=a,
+                    mode=BoxCommand.MODE_SCRIPTED))
+                self.advance(a)
                 return
             if not self.lock.needs_command():
                 self.advance(0.0)
@@ -221,8 +231,9 @@ def main(args: list[str] | None = None) -> int:
 
         def on_command(self, msg: BoxCommand) -> None:
             if self.p["mode"] == "free_run":
-                self.get_logger().warn(f"free_run mode: ignoring command for step {msg.step}",
-                                       throttle_duration_sec=5.0)
+                if msg.mode != BoxCommand.MODE_SCRIPTED:  # not our own echo
+                    self.get_logger().warn(f"free_run mode: ignoring command for step "
+                                           f"{msg.step}", throttle_duration_sec=5.0)
                 return
             if not self.running:
                 self.get_logger().warn(f"rejected command for step {msg.step}: no episode "
