@@ -21,12 +21,20 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
+import os
 
-import numpy as np
-import torch
+# Single-threaded BLAS unless the caller says otherwise (must precede the numpy import): the
+# 109 x 109 products of the backward pass ran 17x faster (0.28 s vs 4.9 s for 4 passes) on
+# one thread than on two busy ones.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from gran_ddp.costs import CostWeights, build_cost  # noqa: E402
 from gran_ddp.execution import PlanExecutor  # noqa: E402

@@ -25,5 +25,7 @@ for target in example1 example2; do
       --mode "$mode" --out "$run"
   done
 done
-python -m gran_eval.compare_runs "$OUT"/runs/* --out "$OUT/table.md"
-echo "reproduce finished in $(( $(date +%s) - t0 )) s; table: $OUT/table.md"
+labels=(); files=()
+for run in "$OUT"/runs/*/; do labels+=("$(basename "$run")"); files+=("$run/report/metrics.json"); done
+ros2 run gran_eval evaluate "${files[@]}" --labels "${labels[@]}" --out "$OUT/table"
+echo "reproduce finished in $(( $(date +%s) - t0 )) s; table: $OUT/table/comparison.md"

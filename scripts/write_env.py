@@ -23,6 +23,9 @@ export RMW_IMPLEMENTATION="${{RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}}"
 # DDS discovery and traffic stay on this host unless GRAN_DISCOVERY_RANGE says otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${{GRAN_DISCOVERY_RANGE:-LOCALHOST}}"
 export PYTHONUNBUFFERED=1
+# Small dense algebra (iLQR backward pass): one BLAS thread is much faster than two on a
+# busy 2-core machine.
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 """
 
 

@@ -22,7 +22,7 @@ SPECS = [
     ParamSpec("mode", "feedback", "default execution mode",
               choices=("open_loop", "feedback", "mpc")),
     ParamSpec("horizon", 90, "N, control steps of a plan", 1, 10_000),
-    ParamSpec("max_iterations", 40, "iLQR iteration cap of a full plan", 0, 10_000),
+    ParamSpec("max_iterations", 10, "iLQR iteration cap of a full plan", 0, 10_000),
     ParamSpec("mpc_iterations", 5, "iteration cap of one MPC re-plan", 0, 1000),
     ParamSpec("replan_interval", 10, "MPC: re-plan every this many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),

@@ -22,11 +22,15 @@ class PlannerConfig:
     """Horizon, bounds, solver limits and cost weights (units in gran_ddp.costs)."""
 
     horizon: int = 90                 # N control steps
-    max_iterations: int = 40          # iLQR iteration cap of a full plan
+    max_iterations: int = 10          # iLQR iteration cap of a full plan
     mpc_iterations: int = 5           # iteration cap of one MPC re-plan
     u_max: float = 8.0                # [m/s^2] |u| bound (box-constrained DDP)
     rel_cost_tol: float = 1e-4        # stop when the relative cost change is below
-    weights: CostWeights = field(default_factory=CostWeights)
+    line_search_batch: int = 4        # step sizes rolled out together in one batch
+    # R = 0.1 s^4/m^2: with the terminal weight Q = 1e3 1/m^2 this keeps the Gauss-Newton
+    # steps inside the region where the learned model is accurate (R = 1e-4 gave accepted
+    # step sizes of 1/64 .. 1/32 and a 10x slower cost decrease on the reference model).
+    weights: CostWeights = field(default_factory=lambda: CostWeights(control=0.1))
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.max_iterations < 0 or self.mpc_iterations < 0:
@@ -78,7 +82,7 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
     opts = ILQROptions(max_iterations=cfg.max_iterations if max_iterations is None
                        else max_iterations, rel_cost_tol=cfg.rel_cost_tol,
                        u_lower=-cfg.u_max, u_upper=cfg.u_max, control_change_weight=w_change,
-                       callback=callback)
+                       line_search_batch=cfg.line_search_batch, callback=callback)
     result = solve(system, cost, x0, np.clip(U0, -cfg.u_max, cfg.u_max), opts)
     return result, system, X_goal
 

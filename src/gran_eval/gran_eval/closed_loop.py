@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-particles", type=int, default=None,
                    help="simulator particles (default: the model's)")
     p.add_argument("--steps", type=int, default=90, help="controlled steps N")
-    p.add_argument("--max-iterations", type=int, default=40)
+    p.add_argument("--max-iterations", type=int, default=10)
     p.add_argument("--material", default="ngf", choices=["ngf", "dp"])
     p.add_argument("--timeout", type=float, default=900.0, help="[s] for the whole episode")
     p.add_argument("--command-timeout", type=float, default=5.0,
@@ -88,6 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     from gran_model.model_io import read_metadata
     meta = read_metadata(args.model)
     n = args.n_particles or int(meta.get("num_particles") or meta["pca"]["num_particles"])
+    from gran_ddp.targets import TargetError, load_target
+    try:
+        target = load_target(args.target)
+        target.check(n)
+    except TargetError as err:
+        print(f"closed_loop: {err}", file=sys.stderr)
+        return 2
+    # the simulator starts from the target's initial frames: same width and seed
+    width = target.box_width or 0.4
+    seed = int(target.meta.get("seed", 0))
     env = child_env()
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     t_start = time.monotonic()
@@ -98,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ros2run("record", "gran_eval", "record", "--out", str(out / "bag"))
     ros2run("sim", "gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={n}",
+            "-p", f"box_width:={width}", "-p", f"seed:={seed}",
             "-p", f"material:={args.material}", "-p", f"controlled_steps:={args.steps}",
             "-p", "autostart:=false", "-p", f"command_timeout:={args.command_timeout}")
     ros2run("model", "gran_model", "model_node", "--ros-args", "-p",
