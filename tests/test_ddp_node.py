@@ -84,11 +84,16 @@ def test_ddp_node_plans_commands_and_holds_safe(tmp_path):
             z = model.pca.project(ep.positions[:6])
             z[5] += 1e-3
             assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 10.0)
-            for k in range(6):
-                pub.publish(SubspaceState(step=k, num_modes=4, coords=z[k].reshape(-1),
-                                          box_x=float(ep.box_pos[k, 0]),
-                                          box_y=float(ep.box_pos[k, 1])))
-            assert spin_until(ex, lambda: 5 in cmds, 10.0), ddp.log()
+            # resend frames 0..5 until the node (whose side of the matching may lag) answers;
+            # repeated states overwrite, and each planned step is commanded once
+            for _ in range(30):
+                for k in range(6):
+                    pub.publish(SubspaceState(step=k, num_modes=4, coords=z[k].reshape(-1),
+                                              box_x=float(ep.box_pos[k, 0]),
+                                              box_y=float(ep.box_pos[k, 1])))
+                if spin_until(ex, lambda: 5 in cmds, 0.3):
+                    break
+            assert 5 in cmds, ddp.log()
             c = cmds[5]
             Xm = np.concatenate([np.r_[z[j].reshape(-1), ep.box_pos[j]] for j in range(6)])
             fb = float((K[0] @ (Xm - X[0]))[0])

@@ -2,6 +2,8 @@
 command, and drops clouds with a wrong point count, NaN or a wrong frame (and keeps going)."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -46,12 +48,21 @@ def test_model_node_projects_predicts_and_drops_bad_clouds(tmp_path):
             assert spin_until(ex, lambda: pc.get_subscription_count() > 0
                               and pu.get_subscription_count() > 0, 60.0), node_proc.log()
             clouds = {}
-            for k in range(6):
-                q = base + rng.normal(scale=1e-3, size=(40, 2))
-                clouds[k] = q
-                t = step_to_ns(k)
+
+            def send(k):
                 pb.publish(BoxState(step=k, x=0.5, y=0.0, width=0.4))
-                pc.publish(cloud_msg(q, t, "box"))
+                pc.publish(cloud_msg(clouds[k], step_to_ns(k), "box"))
+
+            for k in range(6):
+                clouds[k] = base + rng.normal(scale=1e-3, size=(40, 2))
+            # DDS matching is asymmetric: repeat frame 0 (a reset, idempotent) until the
+            # node's side of the subscriptions is matched and it answers
+            deadline = time.monotonic() + 30
+            while 0 not in states and time.monotonic() < deadline:
+                send(0)
+                spin_until(ex, lambda: 0 in states, 0.3)
+            for k in range(1, 6):
+                send(k)
                 ex.spin_once(timeout_sec=0.01)
             # three bad clouds for step 6: too few points, NaN, wrong frame
             t6 = step_to_ns(6)
@@ -63,8 +74,11 @@ def test_model_node_projects_predicts_and_drops_bad_clouds(tmp_path):
             pc.publish(msg)
             pc.publish(cloud_msg(base, t6, "world"))
             assert spin_until(ex, lambda: len(states) == 6, 20.0), node_proc.log()
-            pu.publish(BoxCommand(step=5, accel_x=1.0))
-            assert spin_until(ex, lambda: 6 in preds, 20.0), node_proc.log()
+            for _ in range(60):  # resend: the node's side of /gran/box_command may lag
+                pu.publish(BoxCommand(step=5, accel_x=1.0))
+                if spin_until(ex, lambda: 6 in preds, 0.3):
+                    break
+            assert 6 in preds, node_proc.log()
             spin_until(ex, lambda: 6 in states, 1.0)
             assert 6 not in states, "a bad cloud was projected"
             log = node_proc.log()

@@ -58,3 +58,40 @@ def help_text(prog: str, summary: str, specs: list[ParamSpec]) -> str:
         ch = f" {{{', '.join(s.choices)}}}" if s.choices else ""
         lines.append(f"  {s.name} (default {s.default!r}{rng}{ch}): {s.description}")
     return "\n".join(lines)
+
+
+def wants_help(args: list[str] | None) -> bool:
+    """True if the non-ROS command-line arguments ask for --help / -h."""
+    import sys
+
+    from rclpy.utilities import remove_ros_args
+    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
+    return "-h" in argv or "--help" in argv
+
+
+def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...] = (ValueError,),
+              args: list[str] | None = None) -> int:
+    """rclpy.init, build the node, spin until Ctrl-C / shutdown, clean up; return the exit
+    code (0; 2 with a one-line message on stderr for a configuration error in `errors`; the
+    code of a SystemExit raised by the node, e.g. when its episode is done)."""
+    import sys
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as done:
+        return int(done.code or 0)
+    except errors as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 import time
 
-from gran_common.node_params import ParamSpec, declare, help_text
+from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
 
 SPECS = [
     ParamSpec("model_dir", "", "model directory (required)"),
@@ -34,19 +34,13 @@ SPECS = [
 
 
 def main(args: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.action import ActionServer, GoalResponse
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
-    from rclpy.utilities import remove_ros_args
-
-    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
-    if "-h" in argv or "--help" in argv:
+    if wants_help(args):
         print(help_text("gran_ddp ddp_node", __doc__.strip().splitlines()[0], SPECS))
         return 0
-
     from gran_msgs.action import PlanToTarget
     from gran_msgs.msg import BoxCommand, Plan, SubspaceState
+    from rclpy.action import ActionServer, GoalResponse
+    from rclpy.node import Node
 
     from gran_common import topics
     from gran_common.conversions import qos
@@ -198,21 +192,7 @@ def main(args: list[str] | None = None) -> int:
             self.publish(cmd)
             self.last_state_time = time.monotonic()
 
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DDPNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ModelLoadError, TargetError, ValueError) as err:
-        print(f"ddp_node: {err}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(DDPNode, "ddp_node", (ModelLoadError, TargetError, ValueError), args)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 
-from gran_common.node_params import ParamSpec, declare, help_text
+from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
 
 SPECS = [
     ParamSpec("model_dir", "", "model directory (state_dict + metadata.json); required"),
@@ -24,17 +24,11 @@ SPECS = [
 
 
 def main(args: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
-    from rclpy.utilities import remove_ros_args
-
-    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
-    if "-h" in argv or "--help" in argv:
+    if wants_help(args):
         print(help_text("gran_model model_node", __doc__.strip().splitlines()[0], SPECS))
         return 0
-
     from gran_msgs.msg import BoxCommand, BoxState, SubspaceState
+    from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
 
     from gran_common import topics
@@ -114,21 +108,7 @@ def main(args: list[str] | None = None) -> int:
             except (CloudError, ValueError) as why:
                 self.get_logger().warn(f"ignored /gran/walls: {why}")
 
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ModelNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ModelLoadError, ValueError) as err:
-        print(f"model_node: {err}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(ModelNode, "model_node", (ModelLoadError, ValueError), args)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gran_common.node_params import ParamSpec, declare, help_text
+from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
 
 SPECS = [
     ParamSpec("material", "ngf", "constitutive model", choices=("ngf", "dp")),
@@ -38,6 +38,8 @@ SPECS = [
     ParamSpec("start_subscribers", 0, "autostart waits until /gran/box_state has this many "
               "subscribers (so that no frame is published before the loop is connected)",
               0, 100),
+    ParamSpec("start_delay", 0.5, "[s] autostart waits this long after start_subscribers is "
+              "reached (DDS matching is asymmetric: the subscriber's side may lag)", 0.0, 60.0),
     ParamSpec("accel_file", "", "free_run: accelerations of the controlled steps (.npy, "
               ".csv/.txt one per line, .json list, or a bag directory with /gran/box_command)"),
     ParamSpec("free_run_rate", 60.0, "free_run: frames per second (0: as fast as possible)",
@@ -73,18 +75,12 @@ def load_accels(path: str, settle_frames: int) -> dict[int, float]:
 
 
 def main(args: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
-    from rclpy.utilities import remove_ros_args
-
-    argv = remove_ros_args(args if args is not None else sys.argv)[1:]
-    if "-h" in argv or "--help" in argv:
+    if wants_help(args):
         print(help_text("gran_sim sim_node", __doc__.strip().splitlines()[0], SPECS))
         return 0
-
     from gran_msgs.msg import BoxCommand, BoxState, EpisodeInfo
     from gran_msgs.srv import ResetSim
+    from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import PointCloud2
 
@@ -138,6 +134,7 @@ def main(args: list[str] | None = None) -> int:
             self.done = False
             self.frame = None
             self.last_free_run = 0.0
+            self.matched_at: float | None = None
             period = 0.005
             if self.p["mode"] == "free_run" and self.p["free_run_rate"] > 0:
                 period = min(period, 1.0 / self.p["free_run_rate"])
@@ -170,6 +167,7 @@ def main(args: list[str] | None = None) -> int:
         def start(self) -> None:
             """Start stepping the episode: publish frame 0 and let tick() advance."""
             self.pending_start = False
+            self.matched_at = None
             self.running = True
             self.publish_frame()
 
@@ -202,7 +200,10 @@ def main(args: list[str] | None = None) -> int:
             if not self.running:
                 if (self.pending_start and self.pub_state.get_subscription_count()
                         >= self.p["start_subscribers"]):
-                    self.start()
+                    now = time.monotonic()
+                    self.matched_at = self.matched_at or now
+                    if now - self.matched_at >= self.p["start_delay"]:
+                        self.start()
                 return
             if self.p["mode"] == "free_run":
                 rate = self.p["free_run_rate"]
@@ -266,23 +267,7 @@ def main(args: list[str] | None = None) -> int:
             resp.message = f"reset: seed {seed}, width {width:.3f} m, start={bool(req.start)}"
             return resp
 
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except SystemExit as done:
-        return int(done.code or 0)
-    except (ConfigError, ValueError) as err:
-        print(f"sim_node: configuration error: {err}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(SimNode, "sim_node", (ConfigError, ValueError), args)
 
 
 if __name__ == "__main__":
