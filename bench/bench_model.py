@@ -2,12 +2,14 @@
 
 Measures (median of --repeat runs):
 * a 90-frame open-loop GNN rollout, batch 1 (LearnedModel.rollout_reduced and the stacked
-  StackedTransition.rollout);
+  StackedTransition.rollout), and per episode when --rollout-batch episodes are rolled out
+  together;
 * the Jacobians (A [90, n, n], Bu [90, n, 1]) over a 90-step horizon, one batched call,
   float32 and float64;
 * training throughput (samples/s: forward + backward + Adam step, batch --batch with noise).
 With --sim it also imports gran_sim lazily and times one default simulator episode in the
-same run (reset + F-1 steps) for the speed-up factor.
+same run (reset + F-1 steps; and per episode with 16 episodes per kernel launch) for the
+speed-up factors, single against single and batched against batched.
 
 Usage:
   PYTHONPATH=src/gran_common:src/gran_sim:src/gran_model .venv/bin/python bench/bench_model.py
@@ -73,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--box-particles", type=int, default=8)
     p.add_argument("--sim", action="store_true", help="also time one gran_sim episode")
     p.add_argument("--json", default=None, help="write the results as JSON")
+    p.add_argument("--rollout-batch", type=int, default=64,
+                   help="episodes rolled out together for the throughput figure")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     model, red, w = build_default_model(a.latent, a.mp_steps, a.box_particles)
@@ -100,6 +104,18 @@ def main(argv: list[str] | None = None) -> int:
     X0 = model.transition.stacked_state(ep.z[: C + 1], ep.box[: C + 1])
     U = torch.as_tensor(acc[C: C + H, None], dtype=torch.float32)
     res["rollout_stacked_s"] = _median_time(lambda: model.transition.rollout(X0, U), a.repeat)
+    # throughput: B episodes advanced together (one batched network call per frame)
+    B = a.rollout_batch
+    XB = X0.reshape(1, -1).expand(B, -1).contiguous()
+    UB = U.reshape(1, H, 1).expand(B, -1, -1)
+
+    @torch.no_grad()
+    def batched() -> None:
+        x = XB
+        for k in range(H):
+            x = model.transition.step(x, UB[:, k])
+
+    res["rollout_batched_per_episode_s"] = _median_time(batched, a.repeat) / B
     Xs = model.transition.rollout(X0, U)[:-1]
     res["jacobians_float32_s"] = _median_time(lambda: model.jacobians(Xs, U), a.repeat)
     m64 = model.double()
@@ -133,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         res.update(bench_sim(H, C))
         if "sim_episode_s" in res:
             res["rollout_speedup_vs_sim"] = res["sim_episode_s"] / res["rollout_reduced_s"]
+            res["batched_speedup_vs_sim_batched"] = (res["sim_batched_per_episode_s"]
+                                                     / res["rollout_batched_per_episode_s"])
     for k, v in res.items():
         if k != "config":
             print(f"{k:28s} {v:.4g}" if isinstance(v, float) else f"{k:28s} {v}")
@@ -163,7 +181,14 @@ def bench_sim(horizon: int, history: int) -> dict[str, object]:
     sim.reset(1)
     for a_x in accel:
         sim.step(float(a_x))
-    return {"sim_episode_s": time.perf_counter() - t0, "sim_steps": steps}
+    single = time.perf_counter() - t0
+    # the simulator's own throughput mode: 16 episodes per kernel launch
+    from gran_sim.episodes import run_episodes
+    run_episodes(SimConfig(), np.tile(accel, (16, 1)), list(range(16)), batch_size=16)
+    t0 = time.perf_counter()
+    run_episodes(SimConfig(), np.tile(accel, (16, 1)), list(range(16)), batch_size=16)
+    return {"sim_episode_s": single, "sim_steps": steps,
+            "sim_batched_per_episode_s": (time.perf_counter() - t0) / 16}
 
 
 if __name__ == "__main__":

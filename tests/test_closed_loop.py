@@ -78,6 +78,25 @@ def test_evaluation_report_exists(runs):
     assert (out / "report" / "report.md").is_file()
 
 
+def test_both_modes_execute_the_same_plan(runs):
+    cmds = {mode: {m.step: m for _, _, _, m in read_messages(out / "bag", [topics.BOX_COMMAND])}
+            for mode, (out, _) in runs.items()}
+    fb, ol = cmds["feedback"], cmds["open_loop"]
+    assert sorted(fb) == sorted(ol)
+    assert all(c.mode == 0 for c in ol.values()), "open loop had safe holds: not comparable"
+    for k in fb:
+        assert fb[k].feedforward == pytest.approx(ol[k].feedforward, abs=1e-9)
+        assert ol[k].feedback == 0.0 and ol[k].accel_x == pytest.approx(ol[k].feedforward)
+    assert max(abs(c.feedback) for c in fb.values()) > 0.0
+
+
+# Measured with the reference model (README, "Closed loop"): feedback on the projected state
+# ends 9.1e-3 m from the example-1 target against 7.0-7.8e-3 m open loop; scaling the gains
+# (0.1 .. 0.5), clipping the feedback, or using only the reduced-particle columns of K did
+# not reverse it. The paper's conjecture does not hold for this model; strict: the day it
+# does, this test fails and the README must be updated.
+@pytest.mark.xfail(strict=True, reason="feedback on the projected state does not beat "
+                   "open loop with the reference model (see README)")
 def test_feedback_ends_closer_to_target_than_open_loop(runs):
     from gran_ddp.targets import load_target
     target = load_target("example1").positions

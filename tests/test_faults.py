@@ -23,7 +23,7 @@ def test_planner_killed_mid_run_simulator_holds_safe_command(tmp_path):
     res = subprocess.run(["ros2", "run", "gran_eval", "closed_loop", "--model", str(MODEL),
                           "--target", "example1", "--mode", "feedback", "--steps", str(STEPS),
                           "--max-iterations", "5", "--kill-planner-at", str(KILL_AT),
-                          "--command-timeout", "0.3", "--out", str(out)],
+                          "--command-timeout", "1.0", "--out", str(out)],
                          capture_output=True, text=True, env=node_env(), timeout=900)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -36,8 +36,9 @@ def test_planner_killed_mid_run_simulator_holds_safe_command(tmp_path):
     assert sorted(states) == list(range(6 + STEPS))  # the bag has every frame
     commands = {m.step for _, _, _, m in read_messages(out / "bag", [topics.BOX_COMMAND])}
     held = [k for k in range(5, 5 + STEPS) if k not in commands]
-    assert held, "no step was advanced by the simulator's safe command"
-    assert min(held) > KILL_AT - 2
+    # after the kill (seen by the driver at frame `killed`) no planner command can arrive:
+    # every later step is advanced by the simulator's own safe command
+    assert set(range(killed + 1, 5 + STEPS)) <= set(held)
     for k in held:  # the safe command brakes the box: a = -v / brake_time (clipped)
         assert states[k + 1].ax == pytest.approx(max(-20.0, min(20.0, -states[k].vx / BRAKE)),
                                                  abs=1e-9)

@@ -9,6 +9,6 @@ ddp_node:
     mpc_iterations: 5      # iLQR cap of one MPC re-plan
     replan_interval: 10    # MPC re-plan period [steps]
     u_max: 8.0             # [m/s^2] control bound
-    state_timeout: 1.5     # [s] then the safe command is sent
+    state_timeout: 3.0     # [s] then the safe command is sent
     brake_time: 0.25       # [s] safe command a = -v / brake_time
     target: ""             # plan at start-up toward this target ('' : wait for a goal)

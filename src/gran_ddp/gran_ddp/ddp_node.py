@@ -26,7 +26,7 @@ SPECS = [
     ParamSpec("mpc_iterations", 5, "iteration cap of one MPC re-plan", 0, 1000),
     ParamSpec("replan_interval", 10, "MPC: re-plan every this many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
-    ParamSpec("state_timeout", 1.5, "[s] wait for the next state before the safe command",
+    ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
     ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),

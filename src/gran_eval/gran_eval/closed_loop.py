@@ -68,8 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-iterations", type=int, default=10)
     p.add_argument("--material", default="ngf", choices=["ngf", "dp"])
     p.add_argument("--timeout", type=float, default=900.0, help="[s] for the whole episode")
-    p.add_argument("--command-timeout", type=float, default=5.0,
-                   help="[s] simulator wait for a command before its safe hold")
+    p.add_argument("--command-timeout", type=float, default=10.0,
+                   help="[s] simulator wait for a command before its safe hold (longer than "
+                   "the planner's own state_timeout of 3 s)")
     p.add_argument("--no-evaluate", action="store_true")
     p.add_argument("--kill-planner-at", type=int, default=-1,
                    help="fault injection: SIGKILL the planner when this step is reached")
