@@ -171,6 +171,8 @@ def main(args: list[str] | None = None) -> int:
                 if cmd.source == "safe":
                     self.get_logger().warn(f"safe command for step {step}: {cmd.reason}")
                 self.publish(cmd)
+                # the wait for the next state starts now, not before a (slow) MPC re-plan
+                self.last_state_time = time.monotonic()
                 if step == self.ctrl.end_step:
                     self.get_logger().info(f"plan executed up to step {step}")
 
