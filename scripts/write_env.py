@@ -25,7 +25,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${{GRAN_DISCOVERY_RANGE:-LOCALHOST}}"
 export PYTHONUNBUFFERED=1
 # Small dense algebra (iLQR backward pass): one BLAS thread is much faster than two on a
 # busy 2-core machine.
-export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
+export OPENBLAS_NUM_THREADS="${{OPENBLAS_NUM_THREADS:-1}}"
 """
 
 
