@@ -38,9 +38,7 @@ reference-model: setup
 lock:
 	@rm -rf .venv-lock && python3.11 -m venv .venv-lock \
 	 && .venv-lock/bin/pip install -q -r requirements/requirements.in \
-	 && { sed -n 1,2p requirements/lock.txt; .venv-lock/bin/pip freeze --all \
-	      | grep -v -E '^(pip|wheel)=='; } > requirements/lock.txt.new \
-	 && mv requirements/lock.txt.new requirements/lock.txt && rm -rf .venv-lock
+	 && .venv-lock/bin/python scripts/make_lock.py requirements && rm -rf .venv-lock
 
 clean:
 	rm -rf ros_ws env.sh
