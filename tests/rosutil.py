@@ -59,7 +59,9 @@ class RosRun:
                                      start_new_session=True)
 
     def log(self) -> str:
-        self._log.flush()
+        """The process's output so far (also after stop())."""
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text()
 
     def alive(self) -> bool:
