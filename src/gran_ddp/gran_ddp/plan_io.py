@@ -36,7 +36,7 @@ def load_plan(path: str | Path) -> dict:
     f = path / "plan.npz" if path.is_dir() else path
     if not f.is_file():
         raise FileNotFoundError(f"no plan at {path} (expected plan.npz)")
-    with np.load(f) as data:
+    with np.load(f, allow_pickle=False) as data:  # never unpickle a user file
         return {k: data[k] for k in data.files}
 
 

@@ -346,7 +346,12 @@ def train(
     elapsed0 = 0.0
     ckpt_path = out / CHECKPOINT_FILE
     if resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, map_location=cfg.device, weights_only=False)
+        try:  # weights_only: a crafted checkpoint cannot run code while unpickling
+            ckpt = torch.load(ckpt_path, map_location=cfg.device, weights_only=True)
+        except Exception as err:  # noqa: BLE001 - torch raises UnpicklingError/RuntimeError
+            raise ValueError(f"{ckpt_path}: not a checkpoint this trainer wrote (only "
+                             f"tensors, numbers, strings, lists and dicts are loaded): "
+                             f"{type(err).__name__}: {str(err).splitlines()[0]}") from err
         if ckpt.get("data_key") != data_key:
             raise ValueError(f"{ckpt_path}: checkpoint was made on other data or another "
                              f"split; remove it or train into a new directory")

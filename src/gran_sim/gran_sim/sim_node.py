@@ -64,7 +64,7 @@ def load_accels(path: str, settle_frames: int) -> dict[int, float]:
     if not p.is_file():
         raise ValueError(f"accel_file {path!r} does not exist")
     if p.suffix == ".npy":
-        seq = np.load(p).astype(float).reshape(-1)
+        seq = np.load(p, allow_pickle=False).astype(float).reshape(-1)
     elif p.suffix == ".json":
         seq = np.asarray(json.loads(p.read_text()), dtype=float).reshape(-1)
     else:
