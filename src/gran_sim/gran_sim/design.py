@@ -10,6 +10,10 @@ fixed, f <= 3 Hz). The default grid is 4 widths x 9 frequencies x 9 amplitudes:
   acceleration stays <= accel_cap (12 m/s^2 = 1.2 g, above the friction limit
   g tan(35 deg) = 6.9 m/s^2 so the strongest shakes make the surface fail).
 Seeds are the episode index, so a design is reproducible.
+
+Beyond the paper, the "planner" design holds the planner-like command families of
+`command_families` (piecewise constant, bang-bang, stops, dither) over the same widths, and
+"augmented" is default + planner: data where the iLQR planner drives the model.
 """
 
 from __future__ import annotations
@@ -19,22 +23,36 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .command_families import FAMILIES, family_accels
 from .motions import MAX_FREQUENCY, peak_acceleration, sinusoid_accels
 
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """One scripted episode: box width [m], frequency [Hz], amplitude [m], seed."""
+    """One scripted episode: box width [m], frequency [Hz], amplitude [m], seed.
+
+    family: "sinusoid" (the paper's; frequency and amplitude define it) or one of
+    command_families.FAMILIES (then the seed draws the motion; frequency = amplitude = 0).
+    """
 
     episode_id: str
     width: float
     frequency: float
     amplitude: float
     seed: int
+    family: str = "sinusoid"
+
+    def __post_init__(self) -> None:
+        if self.family != "sinusoid" and self.family not in FAMILIES:
+            raise ValueError(f"EpisodeSpec.family = {self.family!r} is not allowed: choose "
+                             f"'sinusoid' or one of {FAMILIES}")
 
     def accels(self, num_steps: int = 95, settle_frames: int = 6,
                frame_dt: float = 1.0 / 60.0) -> np.ndarray:
         """Per-frame box accelerations [num_steps] [m/s^2]."""
+        if self.family != "sinusoid":
+            return family_accels(self.family, self.seed, num_steps, settle_frames, frame_dt,
+                                 end_at_rest=self.seed % 2 == 0)
         return sinusoid_accels(self.frequency, self.amplitude, num_steps, settle_frames,
                                frame_dt)
 
@@ -96,11 +114,33 @@ def small_design() -> list[EpisodeSpec]:
     return grid_design([0.35, 0.45], [1.5, 3.0], 2)
 
 
-DESIGNS = {"default": default_design, "medium": medium_design, "small": small_design}
+def planner_design(per_family: int = 6, seed_offset: int = 10_000) -> list[EpisodeSpec]:
+    """Planner-like episodes: widths x FAMILIES x per_family seeds (96 by default); even
+    seeds end at rest. Seeds start at seed_offset, apart from the paper grid's."""
+    specs = []
+    idx = 0
+    for w in DEFAULT_WIDTHS:
+        for fam in FAMILIES:
+            for j in range(per_family):
+                seed = seed_offset + idx
+                eid = f"pl{idx:04d}_w{round(w * 1000):03d}_{fam}{j:d}"
+                specs.append(EpisodeSpec(eid, float(w), 0.0, 0.0, seed, fam))
+                idx += 1
+    return specs
+
+
+def augmented_design() -> list[EpisodeSpec]:
+    """The paper's 324 sinusoids plus the 96 planner-like episodes (420)."""
+    return default_design() + planner_design()
+
+
+DESIGNS = {"default": default_design, "medium": medium_design, "small": small_design,
+           "planner": planner_design, "augmented": augmented_design}
 
 
 def get_design(name: str) -> list[EpisodeSpec]:
-    """Design by name: "default" (324), "medium" (48) or "small" (8)."""
+    """Design by name: "default" (324), "medium" (48), "small" (8), "planner" (96) or
+    "augmented" (420)."""
     if name not in DESIGNS:
         raise ValueError(f"design {name!r} is unknown: choose one of {sorted(DESIGNS)}")
     return DESIGNS[name]()
