@@ -70,19 +70,26 @@ def wants_help(args: list[str] | None) -> bool:
 
 
 def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...] = (ValueError,),
-              args: list[str] | None = None) -> int:
-    """rclpy.init, build the node, spin until Ctrl-C / shutdown, clean up; return the exit
-    code (0; 2 with a one-line message on stderr for a configuration error in `errors`; the
-    code of a SystemExit raised by the node, e.g. when its episode is done)."""
+              args: list[str] | None = None, threads: int = 1) -> int:
+    """rclpy.init, build the node, spin until Ctrl-C / SIGTERM / shutdown, clean up; return
+    the exit code (0; 2 with a one-line message on stderr for a configuration error in
+    `errors`; the code of a SystemExit raised by the node, e.g. when its episode is done).
+    `threads` > 1 spins a MultiThreadedExecutor (callback groups of the node run in
+    parallel, e.g. a long plan beside the state handling)."""
     import sys
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     rclpy.init(args=args)
     node = None
     try:
         node = make_node()
-        rclpy.spin(node)
+        if threads > 1:
+            executor = MultiThreadedExecutor(num_threads=threads)
+            executor.add_node(node)
+            executor.spin()
+        else:
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as done:

@@ -96,7 +96,8 @@ class ClosedLoopController:
         X = self.stacked(step)
         if X is None:
             cmd = self.executor.safe_command(step, None, f"frames {step - self.layout.history}"
-                                             f"..{step} are not all projected")
+                                             f"..{step} are not all projected",
+                                             velocity=self.last_velocity(step + 1))
         else:
             if (self.mode is ExecutionMode.MPC and step > self.start_step
                     and self.executor.due_for_replan(step)):
@@ -105,12 +106,18 @@ class ClosedLoopController:
         self.commanded.add(step)
         return cmd
 
+    def last_velocity(self, before: int) -> float | None:
+        """Box x velocity (m/s) from the two newest consecutive known frames < `before`."""
+        for j in sorted((s for s in self.states if s < before), reverse=True):
+            if j - 1 in self.states:
+                return float(self.states[j][1][0] - self.states[j - 1][1][0]) / self.dt
+        return None
+
     def safe(self, step: int, reason: str) -> Command:
+        """Safe (braking) command of `step`: from the stacked state of step - 1 if complete,
+        else from the last known box velocity, else u = 0."""
         X = self.stacked(step - 1)
-        if X is not None:  # brake using the newest known velocity
-            cmd = self.executor.safe_command(step, X, reason)
-        else:
-            cmd = self.executor.safe_command(step, None, reason)
+        cmd = self.executor.safe_command(step, X, reason, velocity=self.last_velocity(step))
         self.commanded.add(step)
         return cmd
 

@@ -7,11 +7,21 @@ step k, stack frames k-C..k and publish /gran/box_command with
 u_k = u_bar_k + K_k (X_k - X_bar_k) (feedback, default), u_bar_k (open_loop), or the same on a
 plan re-optimised every `replan_interval` steps (mpc); clipped to +-u_max. If the state of
 the next step is missing for `state_timeout` seconds, the safe (braking) command is sent and
-a warning logged. Goals with a bad target or model are refused with the reason.
+a warning logged; the safe command brakes from the newest known box velocity.
+
+Robustness: goals with a bad or absurd target (coordinates beyond +-100 m), another model's
+particle count, a horizon beyond `max_horizon` or an iteration cap beyond `max_iterations_cap`
+are refused with the reason. Plans run in their own callback group on a multi-threaded
+executor, so state handling and the watchdog stay alive while a plan is computed; a plan is
+stopped at its next iteration on cancel or shutdown (SIGINT/SIGTERM). Subspace states of
+another model (num_modes), non-finite or absurd ones are dropped with a rate-limited reason;
+no callback can end the process. /gran/plan is stamped with the simulation time of the
+plan's first step (the stamp every other topic carries), so bags replay at simulation pace.
 """
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
@@ -22,6 +32,8 @@ SPECS = [
     ParamSpec("mode", "feedback", "default execution mode",
               choices=("open_loop", "feedback", "mpc")),
     ParamSpec("horizon", 90, "N, control steps of a plan", 1, 10_000),
+    ParamSpec("max_horizon", 1000, "goals with a longer horizon are refused", 1, 10_000),
+    ParamSpec("max_iterations_cap", 1000, "goals with more iterations are refused", 1, 10_000),
     ParamSpec("max_iterations", 10, "iLQR iteration cap of a full plan", 0, 10_000),
     ParamSpec("mpc_iterations", 5, "iteration cap of one MPC re-plan", 0, 1000),
     ParamSpec("replan_interval", 10, "MPC: re-plan every this many steps", 1, 10_000),
@@ -39,11 +51,14 @@ def main(args: list[str] | None = None) -> int:
         return 0
     from gran_msgs.action import PlanToTarget
     from gran_msgs.msg import BoxCommand, Plan, SubspaceState
-    from rclpy.action import ActionServer, GoalResponse
+    from rclpy.action import ActionServer, CancelResponse, GoalResponse
+    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.node import Node
 
     from gran_common import topics
     from gran_common.conversions import qos
+    from gran_common.guard import RateLimitedLog, guarded
+    from gran_common.timing import step_to_ns
     from gran_model.conversions import subspace_from_msg
     from gran_model.model_io import ModelLoadError, load_model
 
@@ -52,10 +67,19 @@ def main(args: list[str] | None = None) -> int:
     from .planner import PlannerConfig, plan
     from .targets import TargetError, load_target
 
+    class PlanStopped(RuntimeError):
+        """A plan stopped at an iteration boundary (goal cancelled or node shutting down)."""
+
     class DDPNode(Node):
         def __init__(self) -> None:
             super().__init__("ddp_node")
             self.p = declare(self, SPECS)
+            if self.p["horizon"] > self.p["max_horizon"]:
+                raise ValueError(f"parameter horizon = {self.p['horizon']} exceeds "
+                                 f"max_horizon = {self.p['max_horizon']}")
+            self.warn = RateLimitedLog(self.get_logger().warn)
+            self.lock = threading.RLock()  # guards self.ctrl / self.model / last_*
+            self.stopping = threading.Event()
             if not self.p["model_dir"]:
                 raise ValueError("parameter model_dir is required")
             self.models = {}
@@ -68,13 +92,19 @@ def main(args: list[str] | None = None) -> int:
             self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,
                                                  qos(topics.BOX_COMMAND))
             self.pub_plan = self.create_publisher(Plan, topics.PLAN, qos(topics.PLAN))
-            self.create_subscription(SubspaceState, topics.SUBSPACE_STATE, self.on_state,
-                                     qos(topics.SUBSPACE_STATE, 100))
-            ActionServer(self, PlanToTarget, topics.PLAN_ACTION, self.execute,
-                         goal_callback=self.on_goal)
             self.last_state_time = None
             self.last_step = -1
-            self.create_timer(0.05, self.watchdog)
+            loop_group = MutuallyExclusiveCallbackGroup()  # states + watchdog, never blocked
+            plan_group = MutuallyExclusiveCallbackGroup()  # one plan at a time
+            self.create_subscription(SubspaceState, topics.SUBSPACE_STATE,
+                                     guarded(self.on_state, self.warn, "state callback"),
+                                     qos(topics.SUBSPACE_STATE, 100),
+                                     callback_group=loop_group)
+            ActionServer(self, PlanToTarget, topics.PLAN_ACTION, self.execute,
+                         goal_callback=self.on_goal, cancel_callback=self.on_cancel,
+                         callback_group=plan_group)
+            self.create_timer(0.05, guarded(self.watchdog, self.warn, "watchdog"),
+                              callback_group=loop_group)
             if self.p["target"]:
                 ok, why = self.make_plan(self.p["target"], self.model, self.p["mode"],
                                          self.cfg)
@@ -93,13 +123,25 @@ def main(args: list[str] | None = None) -> int:
 
         # -- planning ------------------------------------------------------------------
         def on_goal(self, goal) -> GoalResponse:
-            why = self.check_goal(goal)
+            try:
+                why = self.check_goal(goal)
+            except Exception as err:  # noqa: BLE001 - any failure refuses the goal
+                why = f"{type(err).__name__}: {err}"
             if why:
                 self.get_logger().warn(f"refused plan goal: {why}")
                 return GoalResponse.REJECT
             return GoalResponse.ACCEPT
 
+        def on_cancel(self, handle) -> CancelResponse:
+            return CancelResponse.ACCEPT
+
         def check_goal(self, goal) -> str:
+            if goal.horizon > self.p["max_horizon"]:
+                return (f"horizon {goal.horizon} exceeds max_horizon {self.p['max_horizon']} "
+                        "(0 = the node's horizon)")
+            if goal.max_iterations > self.p["max_iterations_cap"]:
+                return (f"max_iterations {goal.max_iterations} exceeds max_iterations_cap "
+                        f"{self.p['max_iterations_cap']}")
             try:
                 model = self.get_model(goal.model_dir or self.p["model_dir"])
                 load_target(goal.target).check(model.pca.num_particles)
@@ -114,15 +156,17 @@ def main(args: list[str] | None = None) -> int:
             target.check(model.pca.num_particles)
             t0 = time.perf_counter()
             result, system, _ = plan(model, target, cfg, callback=feedback)
-            ctrl = self.make_controller(model, mode) if model is not self.model \
-                else self.ctrl
-            ctrl.cfg = cfg
-            ctrl.set_mode(mode)
-            ctrl.install(result, model.history, target)
-            self.ctrl, self.model = ctrl, model
-            self.plan_result = result
+            with self.lock:
+                ctrl = self.make_controller(model, mode) if model is not self.model \
+                    else self.ctrl
+                ctrl.cfg = cfg
+                ctrl.set_mode(mode)
+                ctrl.install(result, model.history, target)
+                self.ctrl, self.model = ctrl, model
+                self.plan_result = result
+            # stamped with the simulation time of the plan's first step, like every topic
             msg = plan_msg(result, system.layout, model.history, target.name, model.model_id,
-                           cfg.u_max, self.get_clock().now().nanoseconds)
+                           cfg.u_max, step_to_ns(model.history, model.dt))
             self.pub_plan.publish(msg)
             self.last_plan_msg = msg
             why = (f"planned toward {target.name}: {result.iterations} iterations, cost "
@@ -139,6 +183,10 @@ def main(args: list[str] | None = None) -> int:
                                 mpc_iterations=self.cfg.mpc_iterations, u_max=self.cfg.u_max)
 
             def feedback(it, cost, mu, alpha):
+                if self.stopping.is_set() or handle.is_cancel_requested:
+                    raise PlanStopped("plan stopped: " + ("the node is shutting down"
+                                                          if self.stopping.is_set()
+                                                          else "goal cancelled"))
                 fb = PlanToTarget.Feedback(iteration=it, cost=float(cost),
                                            regularization=float(mu), step_size=float(alpha))
                 handle.publish_feedback(fb)
@@ -148,9 +196,13 @@ def main(args: list[str] | None = None) -> int:
                 ok, why = self.make_plan(goal.target, self.get_model(goal.model_dir or
                                                                      self.p["model_dir"]),
                                          mode, cfg, feedback)
-            except (ModelLoadError, TargetError, ValueError, RuntimeError) as err:
-                handle.abort()
-                res.success, res.message = False, str(err)
+            except Exception as err:  # noqa: BLE001 - a failed plan ends the goal, not the node
+                if isinstance(err, PlanStopped) and handle.is_cancel_requested:
+                    handle.canceled()
+                else:
+                    handle.abort()
+                res.success, res.message = False, f"{type(err).__name__}: {err}"
+                self.get_logger().warn(f"plan goal failed: {res.message}")
                 return res
             handle.succeed()
             res.success, res.message, res.plan = ok, why, self.last_plan_msg
@@ -158,10 +210,14 @@ def main(args: list[str] | None = None) -> int:
 
         # -- closed loop ---------------------------------------------------------------
         def on_state(self, msg: SubspaceState) -> None:
+            with self.lock:
+                self._on_state(msg)
+
+        def _on_state(self, msg: SubspaceState) -> None:
             try:
-                step, z, box = subspace_from_msg(msg)
+                step, z, box = subspace_from_msg(msg, num_modes=self.model.num_modes)
             except ValueError as why:
-                self.get_logger().warn(f"dropped subspace state: {why}")
+                self.warn(f"dropped subspace state: {why}")
                 return
             self.ctrl.add_state(step, z, box)
             self.last_state_time = time.monotonic()
@@ -169,7 +225,7 @@ def main(args: list[str] | None = None) -> int:
             if self.ctrl.wants(step):
                 cmd = self.ctrl.command(step)
                 if cmd.source == "safe":
-                    self.get_logger().warn(f"safe command for step {step}: {cmd.reason}")
+                    self.warn(f"safe command for step {step}: {cmd.reason}")
                 self.publish(cmd)
                 # the wait for the next state starts now, not before a (slow) MPC re-plan
                 self.last_state_time = time.monotonic()
@@ -184,17 +240,26 @@ def main(args: list[str] | None = None) -> int:
                                              self.model.dt, nominal))
 
         def watchdog(self) -> None:
+            with self.lock:
+                self._watchdog()
+
+        def _watchdog(self) -> None:
             nxt = self.last_step + 1
             if (self.last_state_time is None or not self.ctrl.wants(nxt)
                     or time.monotonic() - self.last_state_time < self.p["state_timeout"]):
                 return
             cmd = self.ctrl.safe(nxt, f"no subspace state for step {nxt} within "
                                       f"{self.p['state_timeout']:.2f} s")
-            self.get_logger().warn(f"safe command for step {nxt}: {cmd.reason}")
+            self.warn(f"safe command for step {nxt}: {cmd.reason}")
             self.publish(cmd)
             self.last_state_time = time.monotonic()
 
-    return spin_node(DDPNode, "ddp_node", (ModelLoadError, TargetError, ValueError), args)
+        def destroy_node(self) -> None:
+            self.stopping.set()  # a running plan stops at its next iteration
+            super().destroy_node()
+
+    return spin_node(DDPNode, "ddp_node", (ModelLoadError, TargetError, ValueError), args,
+                     threads=3)
 
 
 if __name__ == "__main__":

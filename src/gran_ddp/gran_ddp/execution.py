@@ -186,14 +186,20 @@ class PlanExecutor:
         self.last_step = cmd.step
         return cmd
 
-    def safe_command(self, step: int, X_meas: np.ndarray | None, reason: str = "") -> Command:
-        """Brake the box toward rest: ``u_x = -v_x / brake_time`` clipped (see module doc)."""
+    def safe_command(self, step: int, X_meas: np.ndarray | None, reason: str = "",
+                     velocity: float | None = None) -> Command:
+        """Brake the box toward rest: ``u_x = -v_x / brake_time`` clipped (see module doc).
+
+        v_x comes from X_meas if it is a usable stacked state, else from `velocity` (m/s,
+        the last known box velocity); with neither, u = 0."""
         u = np.zeros(self.m)
         X = None if X_meas is None else np.asarray(X_meas, dtype=np.float64)
         L = self.layout
         if X is not None and L is not None and X.shape == (L.n,) and np.all(np.isfinite(X)):
             v_x = (X[L.box_x_index(-1)] - X[L.box_x_index(-2)]) / self.dt
             u[0] = -v_x / self.brake_time
+        elif velocity is not None and np.isfinite(velocity):
+            u[0] = -float(velocity) / self.brake_time
         uc, clipped = self._clip(u)
         zero = np.zeros(self.m)
         return self._remember(Command(uc, zero, zero.copy(), clipped, int(step), "safe", reason))

@@ -27,6 +27,9 @@ PRESETS = ("example1", "example2")
 
 class TargetError(ValueError):
     """A target that cannot be used (the message says why)."""
+MAX_TARGET_COORD = 100.0  # [m] bound on target coordinates (the box is well under 1 m wide)
+
+
 
 
 @dataclass
@@ -53,8 +56,9 @@ class Target:
         np.savez_compressed(path, **arrays)
         return path
 
-    def check(self, num_particles: int) -> None:
-        """Raise TargetError unless the target fits a model with `num_particles`."""
+    def check(self, num_particles: int, max_abs: float = MAX_TARGET_COORD) -> None:
+        """Raise TargetError unless the target fits a model with `num_particles` and every
+        position lies within +-`max_abs` m (an absurd target is refused, not planned)."""
         if self.num_particles != num_particles:
             raise TargetError(f"target {self.name!r} has {self.num_particles} particles; the "
                               f"model's PCA needs {num_particles}")
@@ -73,6 +77,11 @@ def load_target(spec: str | Path) -> Target:
     except (OSError, ValueError) as err:
         raise TargetError(f"target file {path} cannot be read: {err}") from err
     if "positions" not in data:
+        for key in ("positions", "initial_positions", "initial_box"):
+            a = getattr(self, key)
+            if a is not None and a.size and float(np.max(np.abs(a))) > max_abs:
+                raise TargetError(f"target {self.name!r}: {key} reach "
+                                  f"{float(np.max(np.abs(a))):.3g} m; allowed +-{max_abs:g} m")
         raise TargetError(f"target file {path} has no 'positions' array")
     pos = np.asarray(data["positions"], dtype=np.float64)
     if pos.ndim != 2 or pos.shape[1] != 2 or not np.all(np.isfinite(pos)):

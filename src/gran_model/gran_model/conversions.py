@@ -22,12 +22,26 @@ def subspace_msg(step: int, z: np.ndarray, box: np.ndarray, rmse: float, num_par
         num_particles=int(num_particles), model_id=model_id)
 
 
-def subspace_from_msg(msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
-    """(step, z [m, 2], box [2]) of a SubspaceState; raises ValueError if inconsistent."""
+def subspace_from_msg(msg: Any, num_modes: int | None = None,
+                      max_abs: float = 1e3) -> tuple[int, np.ndarray, np.ndarray]:
+    """(step, z [m, 2], box [2]) of a SubspaceState.
+
+    Raises ValueError naming the field if the message is inconsistent, if `num_modes` is
+    given and the message has another m, or if a coordinate or the box position is not
+    finite or beyond +-`max_abs` (m).
+    """
     coords = np.asarray(msg.coords, dtype=np.float64)
     if coords.size != 2 * int(msg.num_modes):
         raise ValueError(f"SubspaceState has {coords.size} coords for num_modes "
                          f"{msg.num_modes} (needs {2 * int(msg.num_modes)})")
-    if not np.all(np.isfinite(coords)):
-        raise ValueError("SubspaceState coords contain NaN or inf")
-    return int(msg.step), coords.reshape(-1, 2), np.array([msg.box_x, msg.box_y])
+    if num_modes is not None and int(msg.num_modes) != int(num_modes):
+        raise ValueError(f"SubspaceState has num_modes {msg.num_modes}; the model has "
+                         f"{num_modes} (from another model?)")
+    if not np.all(np.isfinite(coords)) or (coords.size and np.max(np.abs(coords)) > max_abs):
+        raise ValueError(f"SubspaceState coords contain NaN, inf or values beyond "
+                         f"+-{max_abs:g} m")
+    box = np.array([msg.box_x, msg.box_y], dtype=np.float64)
+    if not np.all(np.isfinite(box)) or np.max(np.abs(box)) > max_abs:
+        raise ValueError(f"SubspaceState box position {box.tolist()} is not finite within "
+                         f"+-{max_abs:g} m")
+    return int(msg.step), coords.reshape(-1, 2), box

@@ -4,8 +4,10 @@ and predicts the next subspace state with the learned model.
 Subscribes /gran/cloud, /gran/box_state, /gran/box_command, /gran/walls; publishes
 /gran/subspace_state (projection of frame k with its reconstruction error) and
 /gran/subspace_prediction (model prediction of frame k+1 from frames k-C..k and the command
-of step k), so that model error is visible online and in bags. Bad clouds (wrong point count,
-NaN, wrong frame) are dropped with a logged reason.
+of step k), so that model error is visible online and in bags. Bad inputs (clouds with a
+wrong point count, NaN or a wrong frame; non-finite or absurd box states, commands and
+walls) are dropped with a rate-limited logged reason; nothing non-finite is published, memory
+stays bounded, and no message can end the process (see gran_model.online).
 """
 from __future__ import annotations
 
@@ -20,6 +22,9 @@ SPECS = [
     ParamSpec("frame_id", "box", "frame_id the clouds must carry"),
     ParamSpec("use_walls_topic", True, "take the box particles from /gran/walls (the box "
               "width of the running episode)"),
+    ParamSpec("max_command", 1000.0, "[m/s^2] commands with a larger |a| are dropped",
+              0.01, 1e6),
+    ParamSpec("keep", 256, "frames / commands kept per table (bounds the memory)", 16, 100_000),
 ]
 
 
@@ -34,11 +39,13 @@ def main(args: list[str] | None = None) -> int:
     from gran_common import topics
     from gran_common.cloud import CloudError
     from gran_common.conversions import cloud_positions, qos
+    from gran_common.guard import RateLimitedLog, guarded
     from gran_common.timing import stamp_to_step
 
     from .conversions import subspace_msg
     from .model_io import ModelLoadError, load_model
-    from .online import BadCloud, OnlineProjector
+    from .online import BadInput, OnlineProjector
+    from .stacked_state import box_coordinate
 
     class ModelNode(Node):
         def __init__(self) -> None:
@@ -47,21 +54,23 @@ def main(args: list[str] | None = None) -> int:
             if not self.p["model_dir"]:
                 raise ValueError("parameter model_dir is required")
             self.model = load_model(self.p["model_dir"], device=self.p["device"])
-            self.online = OnlineProjector(self.model, expected_frame=self.p["frame_id"])
+            self.online = OnlineProjector(self.model, expected_frame=self.p["frame_id"],
+                                          keep=self.p["keep"],
+                                          max_command=self.p["max_command"])
             self.dt = self.model.dt
+            self.warn = RateLimitedLog(self.get_logger().warn)
             self.pub_state = self.create_publisher(SubspaceState, topics.SUBSPACE_STATE,
                                                    qos(topics.SUBSPACE_STATE))
             self.pub_pred = self.create_publisher(SubspaceState, topics.SUBSPACE_PREDICTION,
                                                   qos(topics.SUBSPACE_PREDICTION))
-            self.create_subscription(PointCloud2, topics.CLOUD, self.on_cloud,
-                                     qos(topics.CLOUD, 100))
-            self.create_subscription(BoxState, topics.BOX_STATE, self.on_box,
-                                     qos(topics.BOX_STATE, 100))
-            self.create_subscription(BoxCommand, topics.BOX_COMMAND, self.on_command,
-                                     qos(topics.BOX_COMMAND, 100))
+            subs = [(PointCloud2, topics.CLOUD, self.on_cloud, 100),
+                    (BoxState, topics.BOX_STATE, self.on_box, 100),
+                    (BoxCommand, topics.BOX_COMMAND, self.on_command, 100)]
             if self.p["use_walls_topic"]:
-                self.create_subscription(PointCloud2, topics.WALLS, self.on_walls,
-                                         qos(topics.WALLS))
+                subs.append((PointCloud2, topics.WALLS, self.on_walls, 10))
+            for mtype, topic, cb, depth in subs:
+                self.create_subscription(mtype, topic, guarded(cb, self.warn, f"{topic} "
+                                                               "callback"), qos(topic, depth))
             self.dropped = 0
             self.get_logger().info(
                 f"model {self.model.model_id}: {self.model.num_modes} modes, C = "
@@ -79,34 +88,41 @@ def main(args: list[str] | None = None) -> int:
                 self.pub_pred.publish(subspace_msg(step, z, box, float("nan"),
                                                    self.model.pca.num_particles, True,
                                                    self.model.model_id, self.dt))
+            while self.online.rejected:
+                self.warn(self.online.rejected.pop(0))
 
         def on_cloud(self, msg: PointCloud2) -> None:
             try:
                 step = stamp_to_step(msg.header.stamp.sec, msg.header.stamp.nanosec, self.dt)
                 pos = cloud_positions(msg)
                 self.publish_states(self.online.add_cloud(step, pos, msg.header.frame_id))
-            except (BadCloud, CloudError, ValueError) as why:
+            except (BadInput, CloudError, ValueError) as why:
                 self.dropped += 1
-                self.get_logger().warn(f"dropped cloud: {why}")
+                self.warn(f"dropped cloud: {why}")
 
         def on_box(self, msg: BoxState) -> None:
             try:
-                self.publish_states(self.online.add_box(int(msg.step), [msg.x, msg.y]))
-            except (BadCloud, ValueError) as why:
-                self.get_logger().warn(f"dropped box state: {why}")
+                self.publish_states(self.online.add_box(int(msg.step), box_coordinate(
+                    [msg.x, msg.y], [msg.vx, msg.vy], self.dt)))
+            except (BadInput, ValueError) as why:
+                self.warn(f"dropped box state: {why}")
 
         def on_command(self, msg: BoxCommand) -> None:
-            self.online.add_command(int(msg.step), float(msg.accel_x))
+            try:
+                self.online.add_command(int(msg.step), float(msg.accel_x))
+            except BadInput as why:
+                self.warn(f"dropped box command: {why}")
+                return
             try:
                 self.predict()
             except (ValueError, RuntimeError) as why:
-                self.get_logger().warn(f"prediction for step {msg.step + 1} failed: {why}")
+                self.warn(f"prediction for step {msg.step + 1} failed: {why}")
 
         def on_walls(self, msg: PointCloud2) -> None:
             try:
-                self.model.set_walls(cloud_positions(msg))
+                self.online.add_walls(cloud_positions(msg))
             except (CloudError, ValueError) as why:
-                self.get_logger().warn(f"ignored /gran/walls: {why}")
+                self.warn(f"ignored /gran/walls: {why}")
 
     return spin_node(ModelNode, "model_node", (ModelLoadError, ValueError), args)
 
