@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gran_ddp.ilqr import RunningDerivatives
-from gran_ddp.stacked_state import StackedLayout
+from gran_model.stacked_state import StackedLayout
 
 __all__ = [
     "CostWeights",

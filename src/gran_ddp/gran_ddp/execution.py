@@ -29,7 +29,7 @@ from enum import StrEnum
 import numpy as np
 
 from gran_ddp.ilqr import ILQRResult, shift_plan
-from gran_ddp.stacked_state import StackedLayout
+from gran_model.stacked_state import StackedLayout
 
 __all__ = ["Command", "ExecutionMode", "PlanExecutor", "StoredPlan"]
 

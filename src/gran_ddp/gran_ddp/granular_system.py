@@ -1,12 +1,15 @@
 """Granular system on the stacked state: transition F(X, u) and its structured Jacobian.
 
 Paper, section "Learned Dynamics and Optimal Control", eq. (state-space matrix) and
-(Jacobian matrix). With the layout of :mod:`gran_ddp.stacked_state` (C+1 frames oldest first,
+(Jacobian matrix). With the layout of :mod:`gran_model.stacked_state` (C+1 frames oldest first,
 each ``[z (2m), box (2)]``) and control ``u = [a_x]`` [m/s^2]::
 
     X_{k+1}[frame j]        = X_k[frame j+1]                       j = 0..C-1   (shift, M)
     X_{k+1}[C, reduced]     = predict_reduced(z_hist, box_hist, u)              (learned)
-    X_{k+1}[C, box]         = 2 b_C - b_{C-1} + [u dt^2, 0]                     (integrator)
+    X_{k+1}[C, box]         = 2 p_C - p_{C-1} + [u dt^2, 0]                     (integrator)
+
+(the box entries are box coordinates p = b + (dt/2) v, for which the integrator is the
+simulator's exact box kinematics; gran_model.stacked_state owns layout and kinematics).
 
 The Jacobian ``A = dF/dX`` [n, n] and ``B = dF/du`` [n, 1] are assembled from the analytic
 shift and integrator blocks; only the 2m rows of the model block are computed by autodiff,
@@ -26,7 +29,7 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
-from gran_ddp.stacked_state import StackedLayout
+from gran_model.stacked_state import BOX_JACOBIAN, StackedLayout, next_box_coordinate
 
 __all__ = ["GranularSystem", "ReducedModel"]
 
@@ -112,10 +115,11 @@ class GranularSystem:
         for j in range(L.history):  # shift: new frame j = old frame j+1
             A[j * bl : (j + 1) * bl, (j + 1) * bl : (j + 2) * bl] = np.eye(bl)
         new_box, box_c, box_cm1 = L.box_slice(-1), L.box_slice(-1), L.box_slice(-2)
-        A[new_box, box_c] = 2.0 * np.eye(2)
-        A[new_box, box_cm1] = -np.eye(2)
+        c_cur, c_prev, c_u = BOX_JACOBIAN
+        A[new_box, box_c] = c_cur * np.eye(2)
+        A[new_box, box_cm1] = c_prev * np.eye(2)
         B = np.zeros((n, 1))
-        B[L.box_x_index(-1), 0] = self.dt**2
+        B[L.box_x_index(-1), 0] = c_u * self.dt**2
         return A, B
 
     # ---------------------------------------------------------------- torch transition
@@ -138,8 +142,7 @@ class GranularSystem:
         z_next = self._model_rows(X, u)
         blocks = X.reshape(X.shape[0], L.num_frames, L.block)
         b_c, b_cm1 = blocks[:, -1, 2 * L.num_modes :], blocks[:, -2, 2 * L.num_modes :]
-        accel = torch.stack([u * self.dt**2, torch.zeros_like(u)], dim=-1)
-        b_next = 2.0 * b_c - b_cm1 + accel
+        b_next = next_box_coordinate(b_c, b_cm1, u, self.dt)
         new_block = torch.cat([z_next, b_next], dim=-1)
         return torch.cat([X[:, L.block :], new_block], dim=-1)
 

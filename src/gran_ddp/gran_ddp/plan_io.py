@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from gran_ddp.ilqr import ILQRResult
-from gran_ddp.stacked_state import StackedLayout
+from gran_model.stacked_state import StackedLayout
 
 
 def save_plan(out: str | Path, result: ILQRResult, layout: StackedLayout, start_step: int,

@@ -1,7 +1,8 @@
 """Planning toward a target with iLQR on the learned model (pure; used by the CLI and node).
 
 Initial state X_0: the stacked projection of the target's initial frames 0..C (box at
-(0.5, 0)), or a measured stacked state. Goal X_g: the projected target shape in every frame
+(0.5, 0), at rest; box entries are box coordinates, gran_model.stacked_state), or a measured
+stacked state. Goal X_g: the projected target shape in every frame
 block (only the newest frame's reduced coordinates carry weight, see gran_ddp.costs).
 """
 from __future__ import annotations
@@ -51,7 +52,7 @@ def initial_state(model: object, target: Target) -> np.ndarray:
     target.check(model.pca.num_particles)
     system = GranularSystem(model)
     z = model.pca.project(target.initial_positions)
-    return system.layout.stack(z, target.initial_box)
+    return system.layout.stack(z, target.initial_box_coordinates(system.dt))
 
 
 def goal_state(model: object, target: Target, x0: np.ndarray) -> np.ndarray:

@@ -6,6 +6,8 @@ reachable), stored as an .npz with:
   positions          [n, 2]        target particle positions A (box frame, m)
   initial_positions  [C+1, n, 2]   frames 0..C of the episode it starts from (m)
   initial_box        [C+1, 2]      box bottom centre of those frames (world, m)
+  initial_box_vel    [C+1, 2]      box velocity of those frames (m/s); optional, absent means
+                                   at rest (the settling frames of every episode are)
   reference_accels   [N]           the held-out commands of steps C..C+N-1 (m/s^2)
   box_width          []            inner box width (m)
   meta_json          []            JSON: name, description, seed, material, SimConfig dict
@@ -25,11 +27,11 @@ PRESET_DIR = Path(__file__).resolve().parent / "targets"
 PRESETS = ("example1", "example2")
 
 
-class TargetError(ValueError):
-    """A target that cannot be used (the message says why)."""
 MAX_TARGET_COORD = 100.0  # [m] bound on target coordinates (the box is well under 1 m wide)
 
 
+class TargetError(ValueError):
+    """A target that cannot be used (the message says why)."""
 
 
 @dataclass
@@ -38,6 +40,7 @@ class Target:
     positions: np.ndarray
     initial_positions: np.ndarray | None = None
     initial_box: np.ndarray | None = None
+    initial_box_vel: np.ndarray | None = None
     reference_accels: np.ndarray | None = None
     box_width: float = 0.0
     meta: dict = field(default_factory=dict)
@@ -46,11 +49,23 @@ class Target:
     def num_particles(self) -> int:
         return int(self.positions.shape[0])
 
+    def initial_box_coordinates(self, dt: float) -> np.ndarray:
+        """Box coordinates [C+1, 2] (gran_model.stacked_state.box_coordinate) of the initial
+        frames from ``initial_box`` and ``initial_box_vel`` (zero when absent); dt [s]."""
+        from gran_model.stacked_state import box_coordinate
+
+        if self.initial_box is None:
+            raise TargetError(f"target {self.name!r} has no initial frames")
+        vel = np.zeros_like(self.initial_box) if self.initial_box_vel is None else \
+            self.initial_box_vel
+        return box_coordinate(self.initial_box, vel, dt)
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         arrays = {"positions": self.positions, "box_width": np.float64(self.box_width),
                   "meta_json": np.array(json.dumps({"name": self.name, **self.meta}))}
-        for key in ("initial_positions", "initial_box", "reference_accels"):
+        for key in ("initial_positions", "initial_box", "initial_box_vel",
+                    "reference_accels"):
             if getattr(self, key) is not None:
                 arrays[key] = np.asarray(getattr(self, key), dtype=np.float64)
         np.savez_compressed(path, **arrays)
@@ -62,6 +77,11 @@ class Target:
         if self.num_particles != num_particles:
             raise TargetError(f"target {self.name!r} has {self.num_particles} particles; the "
                               f"model's PCA needs {num_particles}")
+        for key in ("positions", "initial_positions", "initial_box"):
+            a = getattr(self, key)
+            if a is not None and a.size and float(np.max(np.abs(a))) > max_abs:
+                raise TargetError(f"target {self.name!r}: {key} reach "
+                                  f"{float(np.max(np.abs(a))):.3g} m; allowed +-{max_abs:g} m")
 
 
 def load_target(spec: str | Path) -> Target:
@@ -77,11 +97,6 @@ def load_target(spec: str | Path) -> Target:
     except (OSError, ValueError) as err:
         raise TargetError(f"target file {path} cannot be read: {err}") from err
     if "positions" not in data:
-        for key in ("positions", "initial_positions", "initial_box"):
-            a = getattr(self, key)
-            if a is not None and a.size and float(np.max(np.abs(a))) > max_abs:
-                raise TargetError(f"target {self.name!r}: {key} reach "
-                                  f"{float(np.max(np.abs(a))):.3g} m; allowed +-{max_abs:g} m")
         raise TargetError(f"target file {path} has no 'positions' array")
     pos = np.asarray(data["positions"], dtype=np.float64)
     if pos.ndim != 2 or pos.shape[1] != 2 or not np.all(np.isfinite(pos)):
@@ -94,8 +109,13 @@ def load_target(spec: str | Path) -> Target:
         raise TargetError(f"target {path}: initial_positions {ip.shape} / initial_box "
                           f"{None if ib is None else ib.shape} do not match positions "
                           f"{pos.shape}")
+    ibv = data.get("initial_box_vel")
+    if ibv is not None and (ib is None or ibv.shape != ib.shape):
+        raise TargetError(f"target {path}: initial_box_vel {ibv.shape} does not match "
+                          f"initial_box {None if ib is None else ib.shape}")
     return Target(name=meta.pop("name", path.stem), positions=pos, initial_positions=ip,
-                  initial_box=ib, reference_accels=data.get("reference_accels"),
+                  initial_box=ib, initial_box_vel=ibv,
+                  reference_accels=data.get("reference_accels"),
                   box_width=float(data.get("box_width", 0.0)), meta=meta)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gran_ddp.costs import CostWeights, build_cost, newest_frame_particle_weights
-from gran_ddp.stacked_state import StackedLayout
+from gran_model.stacked_state import StackedLayout
 
 L = StackedLayout(num_modes=3, history=2)
 DT = 1 / 60

@@ -6,8 +6,8 @@ import pytest
 from gran_ddp.costs import GranularCost
 from gran_ddp.execution import ExecutionMode, PlanExecutor, StoredPlan
 from gran_ddp.ilqr import ILQROptions, solve
-from gran_ddp.stacked_state import StackedLayout
 from gran_ddp.toy_problems import LinearDynamics
+from gran_model.stacked_state import StackedLayout
 
 A = np.array([[1.02, 0.1], [0.0, 1.01]])  # mildly unstable: open loop lets errors grow
 B = np.array([[0.005], [0.1]])

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from gran_ddp.granular_system import GranularSystem
-from gran_ddp.stacked_state import StackedLayout
 from gran_ddp.standin_models import GNNStandIn, LinearStandIn, MLPStandIn
+from gran_model.stacked_state import StackedLayout
 
 M, C = 3, 2  # small sizes: n = (C+1)(2M+2) = 24
 

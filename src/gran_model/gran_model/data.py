@@ -6,9 +6,10 @@ box_vel [F, 2] (m/s), accel [F-1] (command of step k, m/s^2), walls [n_w, 2] (bo
 info (dict, may hold "episode_id", "frame_dt", "settle_frames", ...).
 
 A training *window* for the prediction of frame t uses frames t-C-1 .. t-1 (C+1 frames) of
-reduced coordinates and box positions plus the command u = accel[t-1] of step t-1 (applied
-from frame t-1 to t); its label is z_t (the acceleration label z_t - 2 z_{t-1} + z_{t-2} is
-formed in the model).
+reduced coordinates and box coordinates (``p = b + T v / 2``, the stacked-state box entry
+of gran_model.stacked_state, exact under the simulator's kinematics) plus the command
+u = accel[t-1] of step t-1 (applied from frame t-1 to t); its label is z_t (the acceleration
+label z_t - 2 z_{t-1} + z_{t-2} is formed in the model).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from gran_model.pca import PCABasis
+from gran_model.stacked_state import box_coordinate
 
 FRAME_DT = 1.0 / 60.0  # [s] default frame period (docs/ARCHITECTURE.md)
 
@@ -131,7 +133,8 @@ class ReducedEpisode:
 
     Attributes:
         z: [F, m, 2] reduced coordinates (box frame, m).
-        box: [F, 2] box bottom centre (world, m).
+        box: [F, 2] box coordinate p = b + (T/2) v of the box bottom centre (world, m; see
+            gran_model.stacked_state.box_coordinate).
         accel: [F-1] command of step k (m/s^2).
         box_particles: [n_b, 2] subsampled wall particles (box frame, m).
         positions: [F, n, 2] full-space particles (kept for full-space errors) or None.
@@ -154,16 +157,21 @@ def reduce_episode(
     episode: Any, pca: PCABasis, num_box_particles: int, keep_positions: bool = True,
     wall_sampling: str = "contour",
 ) -> ReducedEpisode:
-    """Project an episode with the PCA basis and subsample its walls (subsample_walls)."""
+    """Project an episode with the PCA basis, convert its box positions and velocities to box
+    coordinates (needs ``info["frame_dt"]``) and subsample its walls (subsample_walls)."""
     ep = as_episode(episode)
     if ep.positions.shape[1] != pca.num_particles:
         raise ValueError(
             f"episode {ep.episode_id!r} has {ep.positions.shape[1]} particles, the PCA basis "
             f"{pca.num_particles}"
         )
+    dt = ep.info.get("frame_dt")
+    if dt is None or not float(dt) > 0:
+        raise ValueError(f"episode {ep.episode_id!r} needs info['frame_dt'] > 0 s for its box "
+                         f"coordinates, got {dt!r}")
     return ReducedEpisode(
         z=pca.project(ep.positions),
-        box=ep.box_pos.copy(),
+        box=box_coordinate(ep.box_pos, ep.box_vel, float(dt)),
         accel=ep.accel.copy(),
         box_particles=subsample_walls(ep.walls, num_box_particles, wall_sampling),
         positions=ep.positions if keep_positions else None,
@@ -177,7 +185,7 @@ class Windows:
 
     Attributes:
         z_hist: [S, C+1, m, 2] reduced coordinates of frames t-C-1 .. t-1.
-        box_hist: [S, C+1, 2] box positions of the same frames.
+        box_hist: [S, C+1, 2] box coordinates of the same frames.
         u: [S] command of step t-1 (m/s^2).
         z_next: [S, m, 2] reduced coordinates of frame t (the label).
         episode: [S] index of the window's episode in the list it was built from.

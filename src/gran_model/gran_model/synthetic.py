@@ -76,17 +76,19 @@ def make_synthetic_episodes(
         a = np.zeros((frames, hidden_modes))
         box = np.zeros((frames, 2))
         box[:, 0] = 0.5
+        box_vel = np.zeros_like(box)
         a[0] = a[1] = rng.normal(scale=2e-3, size=hidden_modes)
         for t in range(1, frames - 1):
             vel = (a[t] - a[t - 1]) / dt
             acc = (-omega**2 * a[t] - 2 * zeta * omega * vel - gain * accel[t]
                    - nonlinear * omega**2 * a[t] ** 3 / scale**2)
             a[t + 1] = 2 * a[t] - a[t - 1] + dt**2 * acc
-            box[t + 1] = 2 * box[t] - box[t - 1]
-            box[t + 1, 0] += accel[t] * dt**2
+            # the box kinematics of the simulator (exact for a held acceleration)
+            box[t + 1] = box[t] + dt * box_vel[t]
+            box[t + 1, 0] += 0.5 * accel[t] * dt**2
+            box_vel[t + 1] = box_vel[t]
+            box_vel[t + 1, 0] += accel[t] * dt
         positions = base[None] + np.einsum("fk,knd->fnd", a, phis)
-        box_vel = np.zeros_like(box)
-        box_vel[1:] = (box[1:] - box[:-1]) / dt
         info = {"episode_id": f"syn{e:03d}", "frame_dt": dt, "settle_frames": settle_frames,
                 "box_width": width, "frequency": freq, "amplitude": amp}
         episodes.append(Episode(positions, box, box_vel, accel,

@@ -1,12 +1,13 @@
 """The learned model as a differentiable transition on the stacked DDP state.
 
-Stacked state (docs/ARCHITECTURE.md, paper section State-Space Representation): per frame j
-the block is [x_0, y_0, ..., x_{m-1}, y_{m-1}, box_x, box_y] (length 2m+2; reduced
-coordinates row-major [m, 2] in the box frame, then the box bottom centre in the world frame);
-X_k stacks frames k-C .. k, oldest first, n = (C+1)(2m+2). Control u = [a_x] (m/s^2).
+Stacked state and box kinematics: gran_model.stacked_state owns both (StackedLayout; the
+box entry of each frame is the box coordinate p = b + (dt/2) v, for which the recursion below
+is the simulator's exact box integration). Per frame j the block is [x_0, y_0, ...,
+x_{m-1}, y_{m-1}, p_x, p_y]; X_k stacks frames k-C .. k, oldest first, n = (C+1)(2m+2).
+Control u = [a_x] (m/s^2).
 
     X_{k+1} = F(X_k, u_k) = [blocks 1..C of X_k,
-                             [z_{k+1} = GNN(X_k, u_k),  b_{k+1} = 2 b_k - b_{k-1} + [u dt^2, 0]]]
+                             [z_{k+1} = GNN(X_k, u_k),  p_{k+1} = 2 p_k - p_{k-1} + [u dt^2, 0]]]
 
 The rigid box particles are constant in the box frame, so they are not part of the state
 (the paper's identity block); they are a fixed input of the GNN.
@@ -28,6 +29,7 @@ from torch.func import jacrev, vmap
 
 from gran_model.gnn import GNS, GNSConfig
 from gran_model.pca import PCABasis
+from gran_model.stacked_state import BOX_JACOBIAN, StackedLayout, next_box_coordinate
 
 
 class LearnedModel(nn.Module):
@@ -173,6 +175,7 @@ class StackedTransition:
 
     def __init__(self, model: LearnedModel) -> None:
         self.model = model
+        self.layout = StackedLayout(model.num_modes, model.history)
 
     @property
     def state_dim(self) -> int:
@@ -188,13 +191,11 @@ class StackedTransition:
         if X.ndim != 2 or X.shape[1] != self.state_dim:
             raise ValueError(f"X must be [B, n={self.state_dim}] ((C+1)(2m+2) with C={C}, "
                              f"m={m}), got {tuple(X.shape)}")
-        blocks = X.reshape(X.shape[0], C + 1, 2 * m + 2)
-        return blocks[:, :, : 2 * m].reshape(X.shape[0], C + 1, m, 2), blocks[:, :, 2 * m:]
+        return self.layout.unstack(X)
 
     def stack(self, z_hist: torch.Tensor, box_hist: torch.Tensor) -> torch.Tensor:
         """Inverse of unstack: [B, C+1, m, 2], [B, C+1, 2] -> [B, n]."""
-        B, T = z_hist.shape[:2]
-        return torch.cat([z_hist.reshape(B, T, -1), box_hist], dim=-1).reshape(B, -1)
+        return self.layout.stack(z_hist, box_hist)
 
     def _check(self, X: Any, u: Any) -> tuple[torch.Tensor, torch.Tensor]:
         X = self.model._tensor(X)
@@ -213,9 +214,7 @@ class StackedTransition:
         dt = model.dt
         z_hist, box_hist = self.unstack(X)
         z_next = model.gns(z_hist, box_hist, u[:, 0], model.box_particles)
-        b = box_hist
-        b_next = 2.0 * b[:, -1] - b[:, -2]
-        b_next = b_next + torch.cat([u * dt**2, torch.zeros_like(u)], dim=-1)
+        b_next = next_box_coordinate(box_hist[:, -1], box_hist[:, -2], u[:, 0], dt)
         new_block = torch.cat([z_next.reshape(X.shape[0], -1), b_next], dim=-1)
         return torch.cat([X[:, 2 * model.num_modes + 2:], new_block], dim=-1)
 
@@ -292,17 +291,15 @@ class StackedTransition:
         A[:, idx, idx + blk] = 1.0  # shift: new block j = old block j+1
         A[:, C * blk: C * blk + 2 * m] = dz_dx
         last, prev = C * blk + 2 * m, (C - 1) * blk + 2 * m  # box x of frames k and k-1
+        c_cur, c_prev, c_u = BOX_JACOBIAN
         for d in range(2):
-            A[:, last + d, last + d] = 2.0
-            A[:, last + d, prev + d] = -1.0
+            A[:, last + d, last + d] = c_cur
+            A[:, last + d, prev + d] = c_prev
         Bu = X.new_zeros(B, n, 1)
         Bu[:, C * blk: C * blk + 2 * m] = dz_du
-        Bu[:, last, 0] = dt**2
+        Bu[:, last, 0] = c_u * dt**2
         with torch.no_grad():
-            b = X[:, last: last + 2]
-            b_prev = X[:, prev: prev + 2]
-            b_next = 2.0 * b - b_prev
-            b_next[:, 0] += u[:, 0] * dt**2
+            b_next = next_box_coordinate(X[:, last: last + 2], X[:, prev: prev + 2], u[:, 0], dt)
             X_next = torch.cat([X[:, blk:], z_next, b_next], dim=-1)
         return X_next.detach(), A, Bu
 
