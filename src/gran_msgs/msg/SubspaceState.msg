@@ -18,8 +18,11 @@ uint32 num_modes       # n_modes, number of PCA modes (reduced particles)
 # Reduced-particle coordinates [m], row-major [n_modes, 2]: x_0, y_0, x_1, y_1, ...
 float64[] coords
 
-float64 box_x          # [m] world-frame x of the box bottom centre at frame k
-float64 box_y          # [m] world-frame y of the box bottom centre at frame k
+# Box coordinate of frame k, the stacked-state box entry (gran_model.stacked_state):
+# p = b + (frame_dt / 2) v with b, v the world-frame position [m] and velocity [m/s] of the
+# box bottom centre (BoxState x, vx); p = b for a box at rest.
+float64 box_x          # [m] p_x at frame k
+float64 box_y          # [m] p_y at frame k
 
 # [m] root-mean-square distance between the cloud and its reconstruction
 # z W^T + mu (per particle Euclidean distance); NaN for predictions.
