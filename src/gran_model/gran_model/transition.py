@@ -61,6 +61,7 @@ class LearnedModel(nn.Module):
         self.metadata = dict(metadata or {})
         self.model_id = model_id
         self._transition: StackedTransition | None = None
+        self._fast: dict[tuple[torch.dtype, bool], Any] = {}
 
     # ------------------------------------------------------------------ properties
     @property
@@ -109,6 +110,20 @@ class LearnedModel(nn.Module):
             raise ValueError(f"walls give {bp.shape[0]} particles, the model needs "
                              f"{self.config.num_box_particles}")
         self.box_particles = torch.as_tensor(bp, dtype=self.dtype, device=self.device)
+        self._fast.clear()
+
+    def fast_path(self, dtype: torch.dtype | None = None, script: bool | None = None) -> Any:
+        """The fused fast evaluation (gran_model.gnn_fast.FastGNS) of this model's stacked
+        transition, built once per (dtype, script) from the current weights and box
+        particles (same outputs as step/jacobians; rebuilt after set_walls). dtype: default
+        the model's."""
+        from gran_model.gnn_fast import FastGNS
+
+        key = (dtype or self.dtype, script is None or bool(script))
+        if key not in self._fast:
+            self._fast[key] = FastGNS(self.gns, self.box_particles, dtype=key[0],
+                                      script=key[1])
+        return self._fast[key]
 
     # ------------------------------------------------------------------ prediction
     def _tensor(self, x: Any) -> torch.Tensor:
