@@ -270,11 +270,17 @@ def read_messages(path: str | Path, topic_filter: Iterable[str] | None = None
         recover_bag(path)
     wanted = set(topic_filter) if topic_filter is not None else None
     store = typestore()
-    with Reader(path) as reader:
-        _register_bag_types(reader.connections)
-        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
-        for conn, t_ns, raw in reader.messages(connections=conns):
-            yield conn.topic, conn.msgtype, t_ns, store.deserialize_cdr(raw, conn.msgtype)
+    try:
+        with Reader(path) as reader:
+            _register_bag_types(reader.connections)
+            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                yield conn.topic, conn.msgtype, t_ns, store.deserialize_cdr(raw, conn.msgtype)
+    except BagError:
+        raise
+    except Exception as err:  # noqa: BLE001 - rosbags/mcap raise many types for bad files
+        raise BagError(f"bag {path} cannot be read ({type(err).__name__}: {err}); is it a "
+                       "complete rosbag2 directory (metadata.yaml + .mcap)?") from err
 
 
 def _register_bag_types(connections: Sequence[Any]) -> None:

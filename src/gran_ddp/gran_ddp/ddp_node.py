@@ -183,9 +183,9 @@ def main(args: list[str] | None = None) -> int:
                                 mpc_iterations=self.cfg.mpc_iterations, u_max=self.cfg.u_max)
 
             def feedback(it, cost, mu, alpha):
-                if self.stopping.is_set() or handle.is_cancel_requested:
+                if self.shutting_down() or handle.is_cancel_requested:
                     raise PlanStopped("plan stopped: " + ("the node is shutting down"
-                                                          if self.stopping.is_set()
+                                                          if self.shutting_down()
                                                           else "goal cancelled"))
                 fb = PlanToTarget.Feedback(iteration=it, cost=float(cost),
                                            regularization=float(mu), step_size=float(alpha))
@@ -197,11 +197,13 @@ def main(args: list[str] | None = None) -> int:
                                                                      self.p["model_dir"]),
                                          mode, cfg, feedback)
             except Exception as err:  # noqa: BLE001 - a failed plan ends the goal, not the node
+                res.success, res.message = False, f"{type(err).__name__}: {err}"
+                if self.shutting_down():  # SIGINT/SIGTERM: the context is gone, just end
+                    return res
                 if isinstance(err, PlanStopped) and handle.is_cancel_requested:
                     handle.canceled()
                 else:
                     handle.abort()
-                res.success, res.message = False, f"{type(err).__name__}: {err}"
                 self.get_logger().warn(f"plan goal failed: {res.message}")
                 return res
             handle.succeed()
@@ -253,6 +255,9 @@ def main(args: list[str] | None = None) -> int:
             self.warn(f"safe command for step {nxt}: {cmd.reason}")
             self.publish(cmd)
             self.last_state_time = time.monotonic()
+
+        def shutting_down(self) -> bool:
+            return self.stopping.is_set() or not self.context.ok()
 
         def destroy_node(self) -> None:
             self.stopping.set()  # a running plan stops at its next iteration

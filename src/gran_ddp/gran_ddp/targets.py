@@ -18,6 +18,7 @@ measured state); the particle count must match the model's PCA.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,7 +95,7 @@ def load_target(spec: str | Path) -> Target:
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # empty, garbage
         raise TargetError(f"target file {path} cannot be read: {err}") from err
     if "positions" not in data:
         raise TargetError(f"target file {path} has no 'positions' array")

@@ -3,7 +3,8 @@
 Joins the simulator's cloud and box state of each frame by step index, projects the cloud
 into the PCA subspace (with its reconstruction error), keeps the last C+1 projected frames,
 and, given the command of step k, predicts the subspace state of frame k+1 with the model.
-Frames restart at step 0 (a simulator reset) clear the history.
+Frames restart at step 0 (a simulator reset) clear the history (the first cloud or box
+state of frame 0 after a projected frame resets).
 
 Robustness: every input is checked before it is kept (finite coordinates within
 +-`max_coord` m, a box state of two such numbers, a finite command within +-`max_command`
@@ -82,8 +83,8 @@ class OnlineProjector:
     def add_cloud(self, step: int, positions: np.ndarray, frame_id: str) -> list[Projected]:
         """Add the cloud of frame `step`; return states that became complete."""
         self.validate(positions, frame_id)
-        if step == 0:
-            self.reset()
+        if step == 0 and self.states:  # a new episode (a cloud or box of frame 0 may come
+            self.reset()               # first: the other one then joins it, not resets)
         self.clouds[step] = positions
         _bounded(self.clouds, self.keep)
         return self._join(step)

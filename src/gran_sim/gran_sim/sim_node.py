@@ -55,9 +55,12 @@ def load_accels(path: str, settle_frames: int) -> dict[int, float]:
     """Accelerations {step: a} from a file or bag; a plain list covers steps C, C+1, ..."""
     p = Path(path)
     if p.is_dir():
-        from gran_common.bagio import read_messages
-        out = {int(m.step): float(m.accel_x)
-               for _, _, _, m in read_messages(p, ["/gran/box_command"])}
+        from gran_common.bagio import BagError, read_messages
+        try:
+            out = {int(m.step): float(m.accel_x)
+                   for _, _, _, m in read_messages(p, ["/gran/box_command"])}
+        except BagError as err:
+            raise ValueError(f"accel_file {path!r}: {err}") from err
         if not out:
             raise ValueError(f"bag {p} has no /gran/box_command messages")
         return out
@@ -86,6 +89,7 @@ def main(args: list[str] | None = None) -> int:
 
     from gran_common import topics
     from gran_common.conversions import clock_msg, header, qos
+    from gran_common.guard import RateLimitedLog, guarded
     from gran_common.timing import step_to_ns
 
     from .config import ConfigError, SimConfig
@@ -122,11 +126,13 @@ def main(args: list[str] | None = None) -> int:
             self.pub_info = self.create_publisher(EpisodeInfo, topics.EPISODE_INFO,
                                                   qos(topics.EPISODE_INFO))
             self.pub_walls = self.create_publisher(PointCloud2, topics.WALLS, qos(topics.WALLS))
-            self.create_subscription(BoxCommand, topics.BOX_COMMAND, self.on_command,
+            self.warn = RateLimitedLog(self.get_logger().warn)
+            self.create_subscription(BoxCommand, topics.BOX_COMMAND,
+                                     guarded(self.on_command, self.warn, "command callback"),
                                      qos(topics.BOX_COMMAND))
             self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,
                                                  qos(topics.BOX_COMMAND))
-            self.create_service(ResetSim, topics.RESET_SERVICE, self.on_reset)
+            self.create_service(ResetSim, topics.RESET_SERVICE, self.on_reset_guarded)
             self.sim: Simulator | None = None
             self.width = cfg.scene.box_width
             self.seed = self.p["seed"]
@@ -243,9 +249,19 @@ def main(args: list[str] | None = None) -> int:
             try:
                 a = self.lock.check(int(msg.step), float(msg.accel_x))
             except CommandRejected as why:
-                self.get_logger().warn(f"rejected command: {why}")
+                self.warn(f"rejected command: {why}")
                 return
             self.advance(a)
+
+        def on_reset_guarded(self, req: ResetSim.Request,
+                             resp: ResetSim.Response) -> ResetSim.Response:
+            """on_reset; any unexpected error refuses the request with its reason."""
+            try:
+                return self.on_reset(req, resp)
+            except Exception as err:  # noqa: BLE001 - a bad request must not end the node
+                resp.success, resp.message = False, f"reset failed: {type(err).__name__}: {err}"
+                self.warn(resp.message)
+                return resp
 
         def on_reset(self, req: ResetSim.Request, resp: ResetSim.Response) -> ResetSim.Response:
             seed = int(req.seed) or self.seed
