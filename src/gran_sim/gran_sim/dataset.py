@@ -3,14 +3,18 @@ plus `manifest.json` (layout in docs/ARCHITECTURE.md, "Dataset on disk").
 
 Resumable: an episode whose bag is complete is kept and skipped; half-written bags never
 look complete (gran_common.bagio.write_episode writes to a hidden staging directory and
-renames). Several worker processes each run batches of episodes in one Simulator (one kernel
-launch advances the whole batch).
+renames). Several workers each run batches of episodes in one Simulator (one kernel
+launch advances the whole batch); the workers come from a gran_common.engine TaskEngine: a
+local process pool (default) or Ray (a private local instance or a cluster). The batches
+(jobs) are cut from the pending episodes in design order whatever the engine, and the
+simulator is deterministic, so every engine writes the same bags bit for bit. A job is
+idempotent: one run again after its worker died (Ray retries it) rewrites nothing that an
+earlier attempt finished.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import shutil
 import sys
@@ -22,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from gran_common.bagio import EpisodeData, is_complete, write_episode
+from gran_common.bagio import BagError, EpisodeData, is_complete, write_episode
+from gran_common.engine import LocalEngine, TaskEngine
 
 from .config import SimConfig
 from .design import EpisodeSpec
@@ -61,7 +66,12 @@ def pending(out: Path, specs: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
 
 
 def _run_job(job: GenerationJob) -> list[str]:
-    """Simulate and write the episodes of one job (runs in a worker process)."""
+    """Simulate and write the episodes of one job (runs in a worker process); returns their ids.
+
+    Idempotent: an episode already complete on disk (an earlier attempt of this job wrote
+    it before its worker died) is kept as it is, and the same batch is simulated again so
+    the other episodes are the same bits as in an uninterrupted run.
+    """
     from .episodes import run_episodes
     from .ti_backend import ensure_taichi
     cfg = SimConfig.from_dict(job.config)
@@ -79,10 +89,15 @@ def _run_job(job: GenerationJob) -> list[str]:
                     box_width=spec.width, box_height=cfg.scene.wall_height,
                     frequency=spec.frequency, amplitude=spec.amplitude, seed=spec.seed,
                     config=cfg.to_dict())
-        write_episode(episode_dir(Path(job.out), spec.episode_id),
-                      EpisodeData(positions=ep.positions, box_pos=ep.box_pos,
-                                  box_vel=ep.box_vel, accel=ep.accel, walls=ep.walls,
-                                  info=info))
+        path = episode_dir(Path(job.out), spec.episode_id)
+        if not is_complete(path):
+            try:
+                write_episode(path, EpisodeData(positions=ep.positions, box_pos=ep.box_pos,
+                                                box_vel=ep.box_vel, accel=ep.accel,
+                                                walls=ep.walls, info=info))
+            except (BagError, OSError):
+                if not is_complete(path):  # not a concurrent attempt that finished first
+                    raise
         done.append(spec.episode_id)
     return done
 
@@ -132,11 +147,14 @@ def check_compatible(out: Path, cfg: SimConfig, design: str) -> None:
 def generate(out: str | Path, specs: Sequence[EpisodeSpec], cfg: SimConfig, design: str,
              workers: int = 1, batch_size: int = 8, arch: str = "cpu",
              progress: Callable[[int, int], None] | None = None,
-             command: str | None = None) -> dict[str, Any]:
+             command: str | None = None, engine: TaskEngine | None = None) -> dict[str, Any]:
     """Generate every pending episode of `specs` into `out`; return a summary dict.
 
-    workers: processes (each runs batches of `batch_size` episodes per Simulator);
-    progress(done, total) is called as episodes finish (done counts skipped ones too).
+    workers: processes of the default local engine (each runs batches of `batch_size`
+    episodes per Simulator); engine: the TaskEngine that runs the jobs instead (its
+    parallelism sets the Taichi CPU threads of each job); progress(done, total) is called
+    as episodes finish (done counts skipped ones too). The manifest is rewritten atomically
+    after each finished job, from what is complete on disk.
     """
     if workers < 1 or batch_size < 1:
         raise ValueError(f"workers = {workers} and batch_size = {batch_size} must be >= 1")
@@ -153,23 +171,23 @@ def generate(out: str | Path, specs: Sequence[EpisodeSpec], cfg: SimConfig, desi
     if progress:
         progress(done, total)
     t0 = time.monotonic()
-    threads = None if workers == 1 else max(1, (os.cpu_count() or 1) // workers)
+    eng = engine if engine is not None else LocalEngine(workers)
+    if eng.name == "local":
+        par = eng.parallelism
+        threads = None if par == 1 else max(1, (os.cpu_count() or 1) // par)
+    else:  # a Ray task reserves task_cpus CPUs of its node
+        threads = max(1, int(getattr(eng, "task_cpus", 1)))
     jobs = [GenerationJob(str(out), cfg.to_dict(), tuple(todo[i:i + batch_size]), arch, threads)
             for i in range(0, len(todo), batch_size)]
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            done += len(_run_job(job))
+    try:
+        for _, finished in eng.map_unordered(_run_job, jobs):
+            done += len(finished)
             write_manifest(out, design, cfg, specs, cmd)
             if progress:
                 progress(done, total)
-    else:
-        ctx = mp.get_context("spawn")  # taichi runtimes must not be forked
-        with ctx.Pool(workers) as pool:
-            for finished in pool.imap_unordered(_run_job, jobs):
-                done += len(finished)
-                write_manifest(out, design, cfg, specs, cmd)
-                if progress:
-                    progress(done, total)
+    finally:
+        if engine is None:
+            eng.close()
     elapsed = time.monotonic() - t0
     write_manifest(out, design, cfg, specs, cmd,
                    extra={"last_run_seconds": round(elapsed, 2),

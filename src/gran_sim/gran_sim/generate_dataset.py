@@ -4,12 +4,20 @@ Examples:
   ros2 run gran_sim generate_dataset --out data/default              # the paper's 324
   ros2 run gran_sim generate_dataset --out data/small --design small --workers 2
   ros2 run gran_sim generate_dataset --out data/x --set scene.n_particles=500
+  ros2 run gran_sim generate_dataset --out data/small --design small --engine ray --workers 2
+  ros2 run gran_sim generate_dataset --out /shared/data --engine ray --address HEAD_IP:6379
+
+--engine ray without --address starts a private Ray instance on 127.0.0.1 with --workers CPUs;
+with --address the jobs go to that cluster (--out must then be a directory every node sees,
+e.g. NFS). Any engine writes the same bags bit for bit (docs/SCALE_OUT.md).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+
+from gran_common.engine import EngineError, add_engine_arguments, engine_from_args
 
 from .config import SimConfig
 from .design import DESIGNS, get_design
@@ -48,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--design", default="default", choices=sorted(DESIGNS),
                         help="episode design: default (324, the paper's), medium (48), small (8)")
     parser.add_argument("--material", default="ngf", choices=["ngf", "dp"])
-    parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    add_engine_arguments(parser, workers_help="local worker processes, or the CPUs of the "
+                         "private Ray instance (--engine ray without --address)")
     parser.add_argument("--batch-size", type=int, default=8,
                         help="episodes advanced together in one simulator (kernel launch)")
     parser.add_argument("--arch", default="cpu", help="taichi backend (cpu default, cuda...)")
@@ -74,13 +83,20 @@ def main(argv: list[str] | None = None) -> int:
         bar.refresh()
 
     try:
+        engine = engine_from_args(args)
+    except (ValueError, EngineError) as err:
+        parser.error(str(err))
+    try:
         summary = generate(args.out, specs, cfg, args.design, workers=args.workers,
                            batch_size=args.batch_size, arch=args.arch, progress=progress,
-                           command=" ".join(["generate_dataset", *(argv or sys.argv[1:])]))
+                           command=" ".join(["generate_dataset", *(argv or sys.argv[1:])]),
+                           engine=engine)
     except KeyboardInterrupt:
         bar.close()
         print("interrupted: finished episodes are kept; run again to resume", file=sys.stderr)
         return 130
+    finally:
+        engine.close()
     bar.close()
     print(json.dumps(summary))
     return 0
