@@ -5,7 +5,7 @@ ddp_node:
     device: cpu
     mode: feedback         # open_loop | feedback | mpc
     horizon: 90            # N
-    max_iterations: 10     # iLQR cap of a full plan
+    max_iterations: 20     # iLQR cap of a full plan (over all AL outer iterations)
     mpc_iterations: 5      # iLQR cap of one MPC re-plan
     replan_interval: 10    # MPC re-plan period [steps]
     u_max: 8.0             # [m/s^2] control bound

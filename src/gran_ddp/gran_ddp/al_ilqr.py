@@ -16,7 +16,9 @@ Both are once continuously differentiable; the inner solver gets the gradient
 ``(dc/dx)' psi`` with ``psi = lambda + mu c`` (eq) or ``max(0, lambda + mu c)`` (ineq) and the
 Gauss-Newton Hessian ``mu (dc/dx)' D (dc/dx)`` with D the rows where psi > 0 (all rows for eq).
 
-Outer loop (:func:`solve`), from the warm start U0 with lambda = 0 and mu = mu_0:
+Outer loop (:func:`solve`), from the warm start U0 with lambda = 0 and mu = mu_0 (or the
+multipliers and penalty of a previous solve, e.g. shifted for an MPC re-plan with
+:func:`shift_multipliers`):
 
 1. minimise L_A with :func:`gran_ddp.ilqr.solve` (at most ``inner.max_iterations`` line
    searches, warm-started from the last controls and, after the first outer iteration,
@@ -65,7 +67,7 @@ from gran_ddp.ilqr import (
 )
 from gran_ddp.ilqr import solve as ilqr_solve
 
-__all__ = ["ALOptions", "ALResult", "AugmentedCost", "solve"]
+__all__ = ["ALOptions", "ALResult", "AugmentedCost", "shift_multipliers", "solve"]
 
 TERMINATIONS = ("converged", "cancelled", "inner_failure", "iteration_budget",
                 "penalty_limit", "max_outer_iterations")
@@ -175,6 +177,25 @@ class AugmentedCost:
             val += float(v[0])
         return val
 
+    def trajectory_costs(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """``L_A`` [S] of trajectories ``X`` [S, N+1, n], ``U`` [S, N, m] (vectorised; the
+        base cost's ``trajectory_costs`` when it has one)."""
+        X = np.asarray(X, dtype=np.float64)
+        S, N1, n = X.shape
+        base = getattr(self.base, "trajectory_costs", None)
+        J = (np.asarray(base(X, U), dtype=np.float64) if base is not None else
+             np.array([total_cost(self.base, X[i], U[i]) for i in range(S)]))
+        for con, lam in zip(self.constraints.stage, self.lam_stage):
+            c = con.value(X[:, 1:].reshape(-1, n)).reshape(S, N1 - 1, con.dim)
+            lam_b = np.broadcast_to(lam[1:N1], c.shape).reshape(-1, con.dim)
+            v, _, _ = _penalty_terms(c.reshape(-1, con.dim), lam_b, self.mu, con.kind)
+            J = J + v.reshape(S, N1 - 1).sum(axis=1)
+        for con, lam in zip(self.constraints.terminal, self.lam_terminal):
+            c = con.value(X[:, -1])
+            v, _, _ = _penalty_terms(c, np.broadcast_to(lam, c.shape), self.mu, con.kind)
+            J = J + v
+        return J
+
     def _add(self, con: StateConstraint, X: np.ndarray, lam: np.ndarray, g: np.ndarray,
              H: np.ndarray, mask: np.ndarray | None = None) -> None:
         c = con.value(X)
@@ -235,11 +256,30 @@ def _max_violation(constraints: TaskConstraints, X: np.ndarray) -> float:
     return v
 
 
+def shift_multipliers(result: ALResult, s: int, horizon: int
+                      ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """Multipliers of ``result`` for a re-plan ``s`` >= 0 steps later over ``horizon`` steps:
+    stage rows ``k + s`` (padded with the last row), terminal multipliers unchanged."""
+    if s < 0 or horizon < 1:
+        raise ValueError(f"need s >= 0 and horizon >= 1, got s={s}, horizon={horizon}")
+    stage = []
+    for lam in result.multipliers_stage:
+        idx = np.minimum(np.arange(horizon + 1) + s, lam.shape[0] - 1)
+        out = lam[idx].copy()
+        out[0] = 0.0
+        stage.append(out)
+    return tuple(stage), tuple(lam.copy() for lam in result.multipliers_terminal)
+
+
 def solve(dynamics: Dynamics, cost: Cost, constraints: TaskConstraints, x0: np.ndarray,
-          U0: np.ndarray, options: ALOptions | None = None) -> ALResult:
+          U0: np.ndarray, options: ALOptions | None = None,
+          multipliers0: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None,
+          penalty0: float | None = None) -> ALResult:
     """Minimise J subject to ``constraints`` and the inner options' |u| bounds, from the warm
-    start ``U0`` [N, m]; ``x0`` [n] is fixed. See the module docstring for the algorithm and
-    every termination condition. Raises ValueError for malformed inputs (as
+    start ``U0`` [N, m]; ``x0`` [n] is fixed. ``multipliers0`` = (one [N+1, r] per stage
+    constraint, one [r] per terminal constraint) and ``penalty0`` (> 0) warm-start the outer
+    loop (default zeros and ``options.penalty_init``). See the module docstring for the
+    algorithm and every termination condition. Raises ValueError for malformed inputs (as
     :func:`gran_ddp.ilqr.solve`)."""
     o = options or ALOptions()
     U = np.array(U0, dtype=np.float64)
@@ -249,7 +289,19 @@ def solve(dynamics: Dynamics, cost: Cost, constraints: TaskConstraints, x0: np.n
     x0 = np.asarray(x0, dtype=np.float64)
     lam_stage = tuple(np.zeros((N + 1, c.dim)) for c in constraints.stage)
     lam_terminal = tuple(np.zeros(c.dim) for c in constraints.terminal)
-    mu = float(o.penalty_init)
+    if multipliers0 is not None:
+        st, te = multipliers0
+        if (len(st) != len(lam_stage) or len(te) != len(lam_terminal)
+                or any(np.shape(a) != b.shape for a, b in zip(st, lam_stage))
+                or any(np.shape(a) != b.shape for a, b in zip(te, lam_terminal))):
+            raise ValueError(f"multipliers0 must be ({[b.shape for b in lam_stage]}, "
+                             f"{[b.shape for b in lam_terminal]}), got "
+                             f"({[np.shape(a) for a in st]}, {[np.shape(a) for a in te]})")
+        lam_stage = tuple(np.array(a, dtype=np.float64) for a in st)
+        lam_terminal = tuple(np.array(a, dtype=np.float64) for a in te)
+    mu = float(o.penalty_init if penalty0 is None else penalty0)
+    if not 0 < mu <= o.penalty_max:
+        raise ValueError(f"penalty0 must be in (0, penalty_max={o.penalty_max}], got {mu}")
     total_it = 0
     cancelled = False
     reg_hist: list[np.ndarray] = []

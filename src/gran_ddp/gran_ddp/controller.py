@@ -38,6 +38,8 @@ class ClosedLoopController:
                                      u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
                                      brake_time=brake_time, replan_interval=replan_interval)
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # the installed or last re-planned result and its start step (MPC warm start)
+        self.last_result: tuple[ILQRResult | None, int] = (None, 0)
         self.target: Target | None = None
         self.start_step = 0
         self.end_step = -1            # last step with a planned command
@@ -58,6 +60,7 @@ class ClosedLoopController:
     def install(self, result: ILQRResult, start_step: int, target: Target) -> None:
         """Install a plan whose X_bar[0] stacks frames start_step-C..start_step."""
         self.executor.set_plan(StoredPlan.from_result(result, start_step))
+        self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
         self.target = target
         self.start_step = start_step
         self.end_step = start_step + result.horizon - 1
@@ -127,10 +130,13 @@ class ClosedLoopController:
             return
         U0 = self.executor.warm_start(step, remaining)
         t0 = time.perf_counter()
+        prev, prev_start = self.last_result
         result, _, _ = plan(self.model, self.target, self.cfg, x0=X, U0=U0,
-                            max_iterations=self.cfg.mpc_iterations)
+                            max_iterations=self.cfg.mpc_iterations, warm=prev,
+                            shift=step - prev_start)
         end = self.end_step
         self.executor.set_plan(StoredPlan.from_result(result, step))
+        self.last_result = (result, step)
         self.end_step = end
         self.replans.append(ReplanInfo(step, result.iterations, result.cost,
                                        time.perf_counter() - t0))

@@ -5,14 +5,23 @@ The paper's quadratic costs over the stacked state ``X`` [n] and control ``u`` [
     l(X, u)  = 0.5 u' R u + 0.5 (X - X_g)' P (X - X_g)
     Phi(X_N) = 0.5 (X_N - X_g)' Q (X_N - X_g)
 
-plus optional state terms for the box (each a function of the state only):
+plus optional soft state terms for the box (each a function of the state only; the box
+entries of X are box coordinates p, so box velocity and position are exact linear read-outs,
+see gran_model.stacked_state):
 
-- box velocity of the newest frame, ``v = (b_C - b_{C-1}) / dt`` [m/s], penalised as
-  ``0.5 w_v v_x^2`` (running and/or terminal) so the box ends at rest;
-- box position of the newest frame toward ``box_goal_x`` [m] (terminal);
+- box velocity of the newest frame, ``v_x = (p_C - p_{C-1}) / dt`` [m/s], penalised as
+  ``0.5 w_v v_x^2`` (running and/or terminal). This only makes speed expensive: it trades
+  speed against the shape terms and does NOT make the box end at rest (planned final speeds
+  of 0.2-0.5 m/s were measured with it alone). For a task that ends at rest use the hard
+  constraint of gran_ddp.constraints through gran_ddp.al_ilqr (the planner's default,
+  ``PlannerConfig.terminal_speed``);
+- box position of the newest frame, ``b_x = (p_C + p_{C-1}) / 2``, toward ``box_goal_x``
+  [m] (terminal);
 - a workspace hinge ``0.5 w_ws (max(0, b_x - x_max)^2 + max(0, x_min - b_x)^2)`` on the box
-  x of the newest frame (running and terminal). It is once continuously differentiable
-  with a piecewise-constant second derivative (exact everywhere except on the bounds).
+  position of the newest frame (running and terminal). It is a soft penalty (the box can
+  still leave the workspace when the shape terms pay for it; the hard bound is
+  ``PlannerConfig.workspace_constraint``). It is once continuously differentiable with a
+  piecewise-constant second derivative (exact everywhere except on the bounds).
 
 The penalty on control changes is not a function of (x_k, u_k); its weight is handed to the
 solver (``ILQROptions.control_change_weight``), see :func:`build_cost`.
@@ -71,6 +80,11 @@ class LinearResidualTerm:
         r = self.C @ x - self.d
         return 0.5 * float(r @ self.W @ r)
 
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """Values [...] at states ``X`` [..., n] (vectorised :meth:`value`)."""
+        R = X @ self.C.T - self.d
+        return 0.5 * np.einsum("...r,rs,...s->...", R, self.W, R)
+
     def derivatives(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient [N, n] and Hessian [N, n, n] at states ``X`` [N, n]."""
         R = X @ self.C.T - self.d
@@ -98,6 +112,11 @@ class HingeTerm:
     def value(self, x: np.ndarray) -> float:
         v = self._violation(self.C @ x)
         return 0.5 * self.weight * float(v @ v)
+
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """Values [...] at states ``X`` [..., n] (vectorised :meth:`value`)."""
+        V = self._violation(X @ self.C.T)
+        return 0.5 * self.weight * np.sum(V * V, axis=-1)
 
     def derivatives(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         S = X @ self.C.T  # [N, r]
@@ -149,6 +168,21 @@ class GranularCost:
         e = x - self.x_goal
         return 0.5 * float(e @ self.Q @ e) + sum(t.value(x) for t in self.terminal_terms)
 
+    def trajectory_costs(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Total costs [S] of trajectories ``X`` [S, N+1, n], ``U`` [S, N, m] (vectorised
+        sum of :meth:`running` over k = 0..N-1 plus :meth:`terminal`; gran_ddp.ilqr's line
+        search)."""
+        E = X - self.x_goal
+        Er = E[:, :-1]
+        J = 0.5 * np.sum((Er @ self.P) * Er, axis=(1, 2))
+        J += 0.5 * np.sum((U @ self.R) * U, axis=(1, 2))
+        for term in self.running_terms:
+            J += term.values(X[:, :-1]).sum(axis=1)
+        J += 0.5 * np.sum((E[:, -1] @ self.Q) * E[:, -1], axis=1)
+        for term in self.terminal_terms:
+            J += term.values(X[:, -1])
+        return J
+
     def running_derivatives(self, X: np.ndarray, U: np.ndarray) -> RunningDerivatives:
         N, n = X.shape
         m = U.shape[1]
@@ -191,13 +225,22 @@ def newest_frame_particle_weights(layout: StackedLayout, weight: float | np.ndar
 
 
 def box_velocity_term(layout: StackedLayout, dt: float, weight: float) -> LinearResidualTerm:
-    """``0.5 weight v_x^2`` with ``v_x = (box_x[C] - box_x[C-1]) / dt`` [m/s]."""
+    """``0.5 weight v_x^2`` with ``v_x = (p_x[C] - p_x[C-1]) / dt`` [m/s] (exact box velocity
+    of the newest frame; a soft penalty, see the module docstring)."""
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt}")
     C = np.zeros((1, layout.n))
     C[0, layout.box_x_index(-1)] = 1.0 / dt
     C[0, layout.box_x_index(-2)] = -1.0 / dt
     return LinearResidualTerm(C, np.zeros(1), weight)
+
+
+def _box_position_row(layout: StackedLayout) -> np.ndarray:
+    """[1, n] row of ``b_x = (p_x[C] + p_x[C-1]) / 2`` (gran_model.stacked_state)."""
+    C = np.zeros((1, layout.n))
+    C[0, layout.box_x_index(-1)] = 0.5
+    C[0, layout.box_x_index(-2)] = 0.5
+    return C
 
 
 @dataclass(frozen=True)
@@ -208,13 +251,13 @@ class CostWeights:
     particle_terminal: float = 1.0e3  # Q on newest-frame reduced coords [1/m^2]
     control: float = 1.0e-4  # R [s^4/m^2]
     control_change: float = 0.0  # W on (u_k - u_{k-1})^2 [s^4/m^2], handed to the solver
-    box_velocity_running: float = 0.0  # on v_x of the newest frame [s^2/m^2]
-    box_velocity_terminal: float = 1.0  # makes the box end at rest [s^2/m^2]
+    box_velocity_running: float = 0.0  # soft penalty on v_x of the newest frame [s^2/m^2]
+    box_velocity_terminal: float = 1.0  # soft penalty on the final v_x (not rest) [s^2/m^2]
     box_position_terminal: float = 0.0  # toward box_goal_x [1/m^2]
     box_goal_x: float | None = None  # [m] world; None: the box x of the initial state
-    workspace_min_x: float = 0.2  # [m] world, allowed box x range (hinge)
-    workspace_max_x: float = 0.8  # [m]
-    workspace_weight: float = 1.0e3  # [1/m^2], running and terminal
+    workspace_min_x: float = 0.2  # [m] world, allowed box x range (hinge; also the bounds of
+    workspace_max_x: float = 0.8  # [m]  the planner's hard workspace constraint)
+    workspace_weight: float = 1.0e3  # [1/m^2] soft hinge, running and terminal
 
     def __post_init__(self) -> None:
         for name in (
@@ -266,13 +309,11 @@ def build_cost(
         if goal is None:
             if x0 is None:
                 raise ValueError("box_position_terminal > 0 needs box_goal_x or x0")
-            goal = float(np.asarray(x0)[layout.box_x_index(-1)])
-        C = np.zeros((1, layout.n))
-        C[0, layout.box_x_index(-1)] = 1.0
+            goal = float(layout.box_position(np.asarray(x0, dtype=np.float64))[0])
+        C = _box_position_row(layout)
         terminal.append(LinearResidualTerm(C, np.array([goal]), weights.box_position_terminal))
     if weights.workspace_weight > 0:
-        C = np.zeros((1, layout.n))
-        C[0, layout.box_x_index(-1)] = 1.0
+        C = _box_position_row(layout)
         hinge = HingeTerm(C, weights.workspace_min_x, weights.workspace_max_x,
                           weights.workspace_weight)
         running.append(hinge)

@@ -18,7 +18,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--target", required=True, help="preset name or target .npz")
     parser.add_argument("--out", required=True, help="plan directory to write")
     parser.add_argument("--horizon", type=int, default=90)
-    parser.add_argument("--max-iterations", type=int, default=10)
+    parser.add_argument("--max-iterations", type=int, default=20)
     parser.add_argument("--u-max", type=float, default=8.0, help="|u| bound [m/s^2]")
     parser.add_argument("--terminal-weight", type=float, default=None,
                         help="Q on the newest-frame reduced coordinates [1/m^2]")

@@ -4,6 +4,12 @@ Initial state X_0: the stacked projection of the target's initial frames 0..C (b
 (0.5, 0), at rest; box entries are box coordinates, gran_model.stacked_state), or a measured
 stacked state. Goal X_g: the projected target shape in every frame
 block (only the newest frame's reduced coordinates carry weight, see gran_ddp.costs).
+
+The default task ends at rest: the final box speed |v_N| <= ``terminal_speed`` (0.02 m/s)
+and the box inside [workspace_min_x, workspace_max_x] at every step are hard constraints,
+solved by the augmented-Lagrangian iLQR of gran_ddp.al_ilqr (|u| <= u_max stays exact in the
+inner box QP); ``terminal_speed=None`` and ``workspace_constraint=False`` give the plain
+iLQR of gran_ddp.ilqr on the soft costs alone.
 """
 from __future__ import annotations
 
@@ -12,6 +18,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from gran_ddp import al_ilqr
+from gran_ddp.constraints import granular_task_constraints
 from gran_ddp.costs import CostWeights, build_cost
 from gran_ddp.granular_system import GranularSystem
 from gran_ddp.ilqr import ILQROptions, ILQRResult, solve
@@ -23,7 +31,7 @@ class PlannerConfig:
     """Horizon, bounds, solver limits and cost weights (units in gran_ddp.costs)."""
 
     horizon: int = 90                 # N control steps
-    max_iterations: int = 10          # iLQR iteration cap of a full plan
+    max_iterations: int = 20          # iLQR iteration cap of a full plan
     mpc_iterations: int = 5           # iteration cap of one MPC re-plan
     u_max: float = 8.0                # [m/s^2] |u| bound (box-constrained DDP)
     rel_cost_tol: float = 1e-4        # stop when the relative cost change is below
@@ -32,12 +40,30 @@ class PlannerConfig:
     # steps inside the region where the learned model is accurate (R = 1e-4 gave accepted
     # step sizes of 1/64 .. 1/32 and a 10x slower cost decrease on the reference model).
     weights: CostWeights = field(default_factory=lambda: CostWeights(control=0.1))
+    # Hard constraints (gran_ddp.al_ilqr). max_iterations / mpc_iterations then cap the inner
+    # line searches over all outer iterations.
+    terminal_speed: float | None = 0.02   # [m/s] |v_N| bound; None: no terminal constraint
+    workspace_constraint: bool = True     # box x within the weights' workspace, every step
+    constraint_tol: float = 1e-3          # [m/s, m] largest violation accepted on the model
+    al_outer_iterations: int = 8          # cap on multiplier updates
+    al_inner_iterations: int = 4          # line-search cap of one inner solve
+    al_penalty_init: float = 1.0e3        # mu_0 [cost units per (m/s)^2 or m^2]
+    al_penalty_scaling: float = 10.0      # phi
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.max_iterations < 0 or self.mpc_iterations < 0:
             raise ValueError(f"horizon {self.horizon} must be >= 1 and iteration caps >= 0")
         if not self.u_max > 0:
             raise ValueError(f"u_max = {self.u_max} must be > 0")
+        if self.terminal_speed is not None and not self.terminal_speed >= 0:
+            raise ValueError(f"terminal_speed = {self.terminal_speed} must be >= 0 m/s or None")
+        if self.al_inner_iterations < 1:
+            raise ValueError(f"al_inner_iterations = {self.al_inner_iterations} must be >= 1")
+
+    @property
+    def constrained(self) -> bool:
+        """True when the task has hard state constraints (solved by gran_ddp.al_ilqr)."""
+        return self.terminal_speed is not None or self.workspace_constraint
 
 
 def initial_state(model: object, target: Target) -> np.ndarray:
@@ -67,10 +93,14 @@ def goal_state(model: object, target: Target, x0: np.ndarray) -> np.ndarray:
 
 def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | None = None,
          U0: np.ndarray | None = None, max_iterations: int | None = None,
-         callback: Callable[[int, float, float, float], bool | None] | None = None
+         callback: Callable[[int, float, float, float], bool | None] | None = None,
+         warm: al_ilqr.ALResult | None = None, shift: int = 0,
          ) -> tuple[ILQRResult, GranularSystem, np.ndarray]:
     """Plan N = cfg.horizon (or len(U0)) steps from x0 (default: the target's initial
-    frames). Returns (result, system, X_goal)."""
+    frames). Returns (result, system, X_goal); with hard constraints (``cfg.constrained``)
+    the result is an :class:`gran_ddp.al_ilqr.ALResult`. ``warm``: the result of an earlier
+    constrained plan whose multipliers and penalty, shifted by ``shift`` steps, warm-start
+    this one (MPC re-plans)."""
     system = GranularSystem(model)
     x0 = initial_state(model, target) if x0 is None else np.asarray(x0, dtype=np.float64)
     if x0.shape != (system.state_dim,) or not np.all(np.isfinite(x0)):
@@ -84,7 +114,26 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
                        else max_iterations, rel_cost_tol=cfg.rel_cost_tol,
                        u_lower=-cfg.u_max, u_upper=cfg.u_max, control_change_weight=w_change,
                        line_search_batch=cfg.line_search_batch, callback=callback)
-    result = solve(system, cost, x0, np.clip(U0, -cfg.u_max, cfg.u_max), opts)
+    U0 = np.clip(U0, -cfg.u_max, cfg.u_max)
+    if not cfg.constrained:
+        return solve(system, cost, x0, U0, opts), system, X_goal
+    w = cfg.weights
+    constraints = granular_task_constraints(
+        system.layout, system.dt, cfg.terminal_speed,
+        w.workspace_min_x if cfg.workspace_constraint else None,
+        w.workspace_max_x if cfg.workspace_constraint else None)
+    al_opts = al_ilqr.ALOptions(
+        max_outer_iterations=cfg.al_outer_iterations, constraint_tol=cfg.constraint_tol,
+        penalty_init=cfg.al_penalty_init, penalty_scaling=cfg.al_penalty_scaling,
+        max_total_iterations=opts.max_iterations, callback=callback,
+        inner=replace(opts, max_iterations=cfg.al_inner_iterations, callback=None))
+    multipliers0 = penalty0 = None
+    if isinstance(warm, al_ilqr.ALResult) and len(warm.multipliers_stage) == len(
+            constraints.stage) and len(warm.multipliers_terminal) == len(constraints.terminal):
+        multipliers0 = al_ilqr.shift_multipliers(warm, shift, N)
+        penalty0 = min(max(warm.penalty, cfg.al_penalty_init), al_opts.penalty_max)
+    result = al_ilqr.solve(system, cost, constraints, x0, U0, al_opts,
+                           multipliers0=multipliers0, penalty0=penalty0)
     return result, system, X_goal
 
 

@@ -294,3 +294,33 @@ def test_no_constraints_is_the_plain_solver():
     np.testing.assert_allclose(res.U, ref.U, atol=1e-12)
     np.testing.assert_allclose(res.K, ref.K, atol=1e-12)
     assert res.cost == pytest.approx(ref.cost, rel=1e-12)
+
+
+def test_vectorised_augmented_cost_matches_the_sum_of_stage_costs():
+    rng = np.random.default_rng(1)
+    N = 12
+    ws = LinearConstraint(np.array([[1.0, 0.0], [-1.0, 0.0]]), [0.6, 0.6], "ineq", "ws")
+    rest = LinearConstraint(np.eye(2), [1.0, 0.0], "eq", "rest")
+    cons = TaskConstraints(stage=(ws,), terminal=(rest,))
+    lam_s = (np.abs(rng.normal(size=(N + 1, 2))),)
+    lam_t = (rng.normal(size=2),)
+    aug = al_ilqr.AugmentedCost(TrackingCost(np.ones(N + 1), 1.0, 5.0), cons, lam_s, lam_t,
+                                30.0)
+    X = rng.normal(size=(3, N + 1, 2))
+    U = rng.normal(size=(3, N, 1))
+    from gran_ddp.ilqr import total_cost
+
+    ref = [total_cost(aug, X[i], U[i]) for i in range(3)]
+    np.testing.assert_allclose(aug.trajectory_costs(X, U), ref, rtol=1e-12)
+    # finite-difference check of the augmented derivatives (piecewise quadratic)
+    d = aug.running_derivatives(X[0, :-1], U[0])
+    h = 1e-6
+    for k in (1, 5):
+        fd = [(aug.running(X[0, k] + h * e, U[0, k], k) - aug.running(X[0, k] - h * e, U[0, k],
+                                                                      k)) / (2 * h)
+              for e in np.eye(2)]
+        np.testing.assert_allclose(d.l_x[k], fd, atol=1e-6)
+    g, _ = aug.terminal_derivatives(X[0, -1])
+    fd = [(aug.terminal(X[0, -1] + h * e) - aug.terminal(X[0, -1] - h * e)) / (2 * h)
+          for e in np.eye(2)]
+    np.testing.assert_allclose(g, fd, atol=1e-6)

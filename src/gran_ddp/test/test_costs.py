@@ -64,11 +64,11 @@ def test_box_terms_have_the_intended_meaning():
     x[bx] = 0.5
     base = cost.terminal(x)
     moving = x.copy()
-    moving[L.box_x_index(-1)] += 0.01  # 0.6 m/s, within workspace, 0.01 m off the goal
-    v = 0.01 / DT
+    moving[L.box_x_index(-1)] += 0.01  # 0.6 m/s; box position b = (p_C + p_{C-1}) / 2
+    v = 0.01 / DT  # is 0.005 m off the goal (gran_model.stacked_state.box_position)
     # Particle terms do not see box coordinates: only velocity and position terms change.
     assert cost.terminal(moving) - base == pytest.approx(
-        0.5 * 3.0 * v**2 + 0.5 * 4.0 * 0.01**2, rel=1e-9)
+        0.5 * 3.0 * v**2 + 0.5 * 4.0 * 0.005**2, rel=1e-9)
     outside = x.copy()
     outside[bx] = 0.7  # at rest, 0.1 m beyond the workspace
     assert cost.running(outside, np.zeros(1), 0) - cost.running(x, np.zeros(1), 0) == (

@@ -44,13 +44,17 @@ def test_initial_and_goal_states_follow_the_stacked_layout(model, target):
 
 
 def test_plan_lowers_the_cost_within_bounds(model, target):
-    cfg = PlannerConfig(horizon=20, max_iterations=8, u_max=3.0)
+    # the plain iLQR (no hard constraints): accepted steps never raise J
+    cfg = PlannerConfig(horizon=20, max_iterations=8, u_max=3.0, terminal_speed=None,
+                        workspace_constraint=False)
     res, system, _ = plan(model, target, cfg)
     assert res.U.shape == (20, 1) and res.K.shape == (20, 1, 60)
     assert res.cost < res.cost_history[0]
     assert np.all(np.diff(res.cost_history) <= 1e-12)  # accepted steps never raise J
     assert np.all(np.abs(res.U) <= 3.0 + 1e-12)
-    np.testing.assert_allclose(system.rollout(res.X[0], res.U), res.X, atol=1e-9)
+    # float32 model: the solver's batched line-search rollouts and this batch-1 rollout
+    # differ only by the float32 rounding of differently blocked matrix products
+    np.testing.assert_allclose(system.rollout(res.X[0], res.U), res.X, atol=1e-7)
 
 
 def test_target_errors_name_the_problem(model, tmp_path):

@@ -1,0 +1,96 @@
+"""The planner's default task ends at rest: hard terminal speed and workspace constraints
+(gran_ddp.al_ilqr) on a tiny learned model, with |u| <= u_max, each of them active.
+
+Task: drive the box toward x = 0.7 m (terminal position weight) with the workspace ending at
+0.6 m, u_max = 1 m/s^2, 40 steps. Without the hard constraints the plan leaves the workspace
+(0.69 m) and ends at 0.44 m/s; with them every step is inside and the final speed is
+<= 0.02 m/s, up to the planner's constraint tolerance of 1e-3 (m, m/s).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gran_ddp.al_ilqr import ALResult
+from gran_ddp.planner import PlannerConfig, plan, with_overrides
+from gran_ddp.targets import Target
+from tiny_model import make_tiny_model_dir
+
+torch.set_num_threads(1)
+TOL = 1e-3  # PlannerConfig.constraint_tol
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    from gran_model.model_io import load_model
+    return load_model(make_tiny_model_dir(tmp_path_factory.mktemp("m") / "model"))
+
+
+@pytest.fixture(scope="module")
+def target(model):
+    from gran_model.synthetic import make_synthetic_episodes
+    ep = make_synthetic_episodes(num_episodes=1, num_particles=40, hidden_modes=3,
+                                 frames=40, seed=3)[0]
+    return Target(name="synthetic", positions=ep.positions[-1],
+                  initial_positions=ep.positions[:6], initial_box=ep.box_pos[:6],
+                  initial_box_vel=ep.box_vel[:6], box_width=0.2)
+
+
+def _cfg(**kw) -> PlannerConfig:
+    cfg = PlannerConfig(horizon=40, max_iterations=40, u_max=1.0, **kw)
+    return with_overrides(cfg, workspace_min_x=0.2, workspace_max_x=0.6, workspace_weight=0.0,
+                          box_velocity_terminal=0.0, box_position_terminal=100.0,
+                          box_goal_x=0.7, control=0.01)
+
+
+def _box(res, system):
+    L = system.layout
+    return L.box_position(res.X)[:, 0], L.box_velocity(res.X, system.dt)[:, 0]
+
+
+def test_default_task_is_the_constrained_one():
+    cfg = PlannerConfig()
+    assert cfg.constrained and cfg.terminal_speed == 0.02 and cfg.workspace_constraint
+
+
+@pytest.fixture(scope="module")
+def plans(model, target):
+    soft = plan(model, target, _cfg(terminal_speed=None, workspace_constraint=False))
+    hard = plan(model, target, _cfg())
+    return soft, hard
+
+
+def test_without_constraints_the_box_leaves_and_keeps_moving(plans):
+    (soft, system, _), _ = plans
+    b, v = _box(soft, system)
+    assert b.max() > 0.65 and abs(v[-1]) > 0.3
+    assert not isinstance(soft, ALResult)
+
+
+def test_constrained_plan_ends_at_rest_inside_the_workspace(plans):
+    _, (hard, system, _) = plans
+    assert isinstance(hard, ALResult) and hard.termination == "converged"
+    b, v = _box(hard, system)
+    assert abs(v[-1]) <= 0.02 + TOL
+    assert b[1:].max() <= 0.6 + TOL and b.min() >= 0.2 - TOL
+    assert np.max(np.abs(hard.U)) <= 1.0  # the |u| bound is exact
+    assert np.sum(np.isclose(np.abs(hard.U), 1.0)) >= 1  # and active
+    # both constraints are active: positive multipliers, the speed at its bound
+    assert np.any(hard.multipliers_terminal[0] > 0) and np.any(hard.multipliers_stage[0] > 0)
+    assert abs(v[-1]) == pytest.approx(0.02, abs=TOL) and b.max() == pytest.approx(0.6, abs=TOL)
+    assert hard.violation <= TOL and set(hard.violations) == {"workspace", "terminal_speed"}
+    np.testing.assert_allclose(system.rollout(hard.X[0], hard.U), hard.X, atol=1e-6)
+
+
+def test_mpc_replan_keeps_the_constraints_with_warm_multipliers(model, plans, target):
+    _, (hard, system, _) = plans
+    s = 10
+    U0 = hard.U[s:]
+    re, system, _ = plan(model, target, _cfg(), x0=hard.X[s], U0=U0, max_iterations=5,
+                         warm=hard, shift=s)
+    assert isinstance(re, ALResult) and re.horizon == 40 - s
+    assert re.penalty_history[0] == hard.penalty  # warm penalty
+    b, v = _box(re, system)
+    assert abs(v[-1]) <= 0.02 + TOL and b.max() <= 0.6 + TOL
+    assert np.max(np.abs(re.U)) <= 1.0
