@@ -3,6 +3,12 @@
 Reads DIR/manifest.json and the episodes (bags via gran_common.bagio, or .npz), fits PCA on
 the training split, trains the GNN with early stopping on the validation rollout error and
 writes MODEL_DIR (model.pt, metadata.json, checkpoint.pt, train_log.csv, plots).
+
+Data-parallel on N processes (DDP; gloo on the CPU, nccl with --device cuda), same global
+--batch-size and so the same loss curve as one process (docs/SCALE_OUT.md):
+  torchrun --nproc-per-node 2 --master-addr 127.0.0.1 --master-port 29511 \
+      -m gran_model.train_cli --data DIR --out MODEL_DIR --threads 1
+Only rank 0 writes MODEL_DIR.
 """
 
 from __future__ import annotations
@@ -81,19 +87,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    import os
+
     from gran_model.data import load_dataset
     from gran_model.training import train
 
     try:
         cfg = config_from_args(args)
         episodes, info = load_dataset(args.data, limit=args.limit)
-        print(f"train: {len(episodes)} episodes from {args.data}", file=sys.stderr)
+        rank = int(os.environ.get("RANK", "0"))
+        if rank == 0:
+            print(f"train: {len(episodes)} episodes from {args.data}", file=sys.stderr)
         result = train(episodes, cfg, args.out, resume=args.resume, dataset_info=info,
                        command_line=shlex.join(["train", *argv]),
                        progress=not args.no_progress)
     except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"train: error: {exc}", file=sys.stderr)
         return 2
+    if rank != 0:
+        return 0
     print(f"model {result.model_id} written to {args.out}: best epoch {result.best_epoch}, "
           f"validation rollout RMSE {1e3 * result.best_val_rollout_rmse:.4f} e-3 m "
           f"(subspace){', stopped early' if result.stopped_early else ''}")

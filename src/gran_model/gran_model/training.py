@@ -14,6 +14,16 @@ a_target = z_{k+1} - 2 (z_k + n_k) + (z_{k-1} + n_{k-1}) + n_k.
 
 Output directory: model.pt + metadata.json (model_io), checkpoint.pt (resume),
 train_log.csv, loss.png, rollout.png, pca_variance.png, linear_baseline.npz.
+
+Data-parallel training (torch DistributedDataParallel): started under `torchrun` (WORLD_SIZE
+> 1 in the environment) every process prepares the same data and draws the same permutation
+and noise from the same seeded generator, so each global batch (`batch_size` windows) is the
+one a single process would use; rank r takes rows r, r + W, ... of it, the loss is scaled so
+that DDP's gradient average is the gradient of the global-batch mean, and the parameters stay
+identical on every rank. The loss curve equals the single-process one up to float rounding
+of the reduction order (tests/test_ddp_training.py states the tolerance). Backend gloo on
+the CPU, nccl on CUDA (each process on cuda:LOCAL_RANK). Only rank 0 writes files (model,
+metadata, checkpoint, log, plots); the others wait for it at the end and load its model.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -156,6 +167,83 @@ def _loss(gns: GNS, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tenso
           z_next: torch.Tensor, bp: torch.Tensor, noise_scale: float,
           generator: torch.Generator | None) -> torch.Tensor:
     """MSE of the normalised acceleration label (optionally with random-walk noise)."""
+    z_noisy, target = _noisy_inputs(gns, z_hist, z_next, noise_scale, generator)
+    pred = gns.normalised_acceleration(z_noisy, box_hist, u, bp)
+    return torch.mean((pred - target) ** 2)
+
+
+class _Forward(torch.nn.Module):
+    """GNS.normalised_acceleration as forward(), the call DistributedDataParallel wraps."""
+
+    def __init__(self, gns: GNS) -> None:
+        super().__init__()
+        self.gns = gns
+
+    def forward(self, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor,
+                bp: torch.Tensor) -> torch.Tensor:
+        return self.gns.normalised_acceleration(z_hist, box_hist, u, bp)
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    """Process group of a torchrun start: rank, world size, backend, this rank's device."""
+
+    rank: int = 0
+    world: int = 1
+    backend: str = ""
+    device: str = "cpu"
+    owns_group: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> DistInfo:
+    """DistInfo from the torchrun environment (WORLD_SIZE, RANK, LOCAL_RANK); initialises the
+    default process group (gloo for "cpu", nccl for "cuda") unless it exists already.
+    Without WORLD_SIZE > 1: a single process on `device`."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo(device=device)
+    import torch.distributed as dist
+
+    cuda = device.startswith("cuda")
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = f"cuda:{local}" if cuda else "cpu"
+    if cuda:
+        torch.cuda.set_device(local)
+    owns = not dist.is_initialized()
+    if owns:
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return DistInfo(rank=dist.get_rank(), world=dist.get_world_size(),
+                    backend=dist.get_backend(), device=dev, owns_group=owns)
+
+
+def _train_loss(forward: torch.nn.Module, gns: GNS, z_hist: torch.Tensor,
+                box_hist: torch.Tensor, u: torch.Tensor, z_next: torch.Tensor,
+                bp: torch.Tensor, noise_scale: float, generator: torch.Generator,
+                dist_info: DistInfo) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss to backpropagate, this rank's share of the global-batch mean) for one global
+    batch of B windows (shapes as _loss). One process: the plain mean (== _loss). W ranks:
+    the noise is drawn for all B rows (same generator stream on every rank), rank r keeps
+    rows r::W and backpropagates W * sum / (B * elements per row), which DDP's average over
+    the ranks turns into the gradient of the global mean."""
+    if dist_info.world == 1:
+        loss = _loss(gns, z_hist, box_hist, u, z_next, bp, noise_scale, generator)
+        return loss, loss.detach()
+    z_in, target = _noisy_inputs(gns, z_hist, z_next, noise_scale, generator)
+    rows = slice(dist_info.rank, None, dist_info.world)
+    pred = forward(z_in[rows], box_hist[rows], u[rows], bp[rows])
+    sq = torch.sum((pred - target[rows]) ** 2)
+    per_row = target[0].numel()
+    share = sq / (per_row * target.shape[0])
+    return share * dist_info.world, share.detach()
+
+
+def _noisy_inputs(gns: GNS, z_hist: torch.Tensor, z_next: torch.Tensor, noise_scale: float,
+                  generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(input history with random-walk noise [B, C+1, m, 2], normalised label [B, m, 2])."""
     if noise_scale > 0:
         C = z_hist.shape[1] - 1
         std = noise_scale * gns.vel_std / math.sqrt(C)  # [m, 2]
@@ -167,9 +255,7 @@ def _loss(gns: GNS, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tenso
     else:
         z_noisy = z_hist
         target = z_next - 2.0 * z_hist[:, -1] + z_hist[:, -2]
-    target = (target - gns.acc_mean) / gns.acc_std
-    pred = gns.normalised_acceleration(z_noisy, box_hist, u, bp)
-    return torch.mean((pred - target) ** 2)
+    return z_noisy, (target - gns.acc_mean) / gns.acc_std
 
 
 def _val_loss(gns: GNS, data: _Tensors, batch: int) -> float:
@@ -183,6 +269,18 @@ def _val_loss(gns: GNS, data: _Tensors, batch: int) -> float:
             total += float(loss) * n
             count += n
     return total / max(count, 1)
+
+
+def _agree(flag: bool, dist_info: DistInfo) -> bool:
+    """Rank 0's decision, the same on every rank (one process: flag itself)."""
+    if dist_info.world == 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([1.0 if flag else 0.0],
+                     device=dist_info.device if dist_info.backend == "nccl" else "cpu")
+    dist.broadcast(t, src=0)
+    return bool(t.item())
 
 
 def rollout_rmse(model: LearnedModel, episodes: Sequence[ReducedEpisode]) -> float:
@@ -304,17 +402,37 @@ def train(
         progress: show a tqdm progress bar.
         max_epochs: stop after this many epochs in this call (for tests of resume).
 
+    Under torchrun (WORLD_SIZE > 1) the processes train one model data-parallel (module
+    docstring); cfg.batch_size is the global batch.
+
     Returns:
         TrainResult with the best model (lowest validation rollout error) loaded.
     """
-    from tqdm.auto import tqdm
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {cfg.device!r} selected but CUDA is not available")
+    dist_info = init_distributed(cfg.device)
+    try:
+        return _train(episodes, cfg, Path(out_dir), resume, dataset_info, command_line,
+                      progress and dist_info.is_main, max_epochs, dist_info)
+    finally:
+        if dist_info.owns_group:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
+           dataset_info: dict[str, Any] | None, command_line: str, progress: bool,
+           max_epochs: int | None, dist_info: DistInfo) -> TrainResult:
+    """train() in one process of `dist_info` (see train)."""
+    from tqdm.auto import tqdm
+
+    main = dist_info.is_main
+    dev = dist_info.device if dist_info.world > 1 else cfg.device
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     prep = prepare(episodes, cfg)
     pca: PCABasis = prep["pca"]
@@ -328,13 +446,19 @@ def train(
     gcfg = cfg.gns_config(pca.num_modes, prep["dt"])
     gns = GNS(gcfg, stats)
     model = LearnedModel(gns, pca, train_red[_default_box_index(train_red)].box_particles)
-    model.to(cfg.device)
-    train_t = _Tensors(train_w, np.stack([r.box_particles for r in train_red]), cfg.device)
-    val_t = _Tensors(val_w, np.stack([r.box_particles for r in val_red]), cfg.device)
+    model.to(dev)
+    train_t = _Tensors(train_w, np.stack([r.box_particles for r in train_red]), dev)
+    val_t = _Tensors(val_w, np.stack([r.box_particles for r in val_red]), dev)
+    forward: torch.nn.Module = _Forward(gns)
+    if dist_info.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        forward = DistributedDataParallel(forward, device_ids=[torch.device(dev).index]
+                                          if dev.startswith("cuda") else None)
     opt = torch.optim.Adam(gns.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gamma = (cfg.lr_final / cfg.lr) ** (1.0 / max(cfg.epochs, 1))
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
-    gen = torch.Generator(device=cfg.device)
+    gen = torch.Generator(device=dev)
     gen.manual_seed(cfg.seed)
     train_ids = [prep["ids"][i] for i in prep["train_idx"]]
     val_ids = [prep["ids"][i] for i in prep["val_idx"]]
@@ -347,7 +471,7 @@ def train(
     ckpt_path = out / CHECKPOINT_FILE
     if resume and ckpt_path.is_file():
         try:  # weights_only: a crafted checkpoint cannot run code while unpickling
-            ckpt = torch.load(ckpt_path, map_location=cfg.device, weights_only=True)
+            ckpt = torch.load(ckpt_path, map_location=dev, weights_only=True)
         except Exception as err:  # noqa: BLE001 - torch raises UnpicklingError/RuntimeError
             raise ValueError(f"{ckpt_path}: not a checkpoint this trainer wrote (only "
                              f"tensors, numbers, strings, lists and dicts are loaded): "
@@ -382,15 +506,20 @@ def train(
         "pca_quality": pca_quality(pca, [prep["episodes"][i] for i in prep["train_idx"]],
                                    [prep["episodes"][i] for i in prep["val_idx"]]),
     }
+    if dist_info.world > 1:
+        meta_extra["training"]["distributed"] = {"world_size": dist_info.world,
+                                                 "backend": dist_info.backend}
     linear = LinearDynamics.fit(train_w, cfg.ridge)
-    linear.save(out / "linear_baseline.npz")
-    plot_cumulative_variance(pca, out / "pca_variance.png")
+    if main:
+        linear.save(out / "linear_baseline.npz")
+        plot_cumulative_variance(pca, out / "pca_variance.png")
 
     t0 = time.perf_counter()
     n = len(train_t)
     end_epoch = cfg.epochs if max_epochs is None else min(cfg.epochs, start_epoch + max_epochs)
     stopped_early = False
     state = {"best": best, "best_epoch": best_epoch, "bad": bad, "step": step}
+    timing = {"seconds": 0.0, "samples": 0}  # optimisation steps only (no evaluation)
 
     def evaluate_and_log(done: int, train_loss: float, lr: float) -> None:
         """Validate after `done` epochs, keep the best model, log, checkpoint."""
@@ -403,13 +532,16 @@ def train(
             state.update(best=roll, best_epoch=done, bad=0)
             meta_extra["training"].update({"best_epoch": done, "best_val_rollout_rmse": roll,
                                            "best_val_loss": val_loss, "step": state["step"]})
-            save_model(model, out, meta_extra)
+            if main:
+                save_model(model, out, meta_extra)
         elif done > 0:
             state["bad"] += 1
         rows.append({"epoch": done, "step": state["step"], "lr": lr, "train_loss": train_loss,
                      "val_loss": val_loss, "val_rollout_rmse": roll,
                      "best_val_rollout_rmse": state["best"],
                      "elapsed_s": elapsed0 + time.perf_counter() - t0})
+        if not main:
+            return
         _write_log(out / LOG_FILE, rows)
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "generator": gen.get_state(),
@@ -427,40 +559,58 @@ def train(
     epoch = start_epoch
     for epoch in bar:
         gns.train()
-        perm = torch.randperm(n, generator=gen, device=cfg.device)
+        perm = torch.randperm(n, generator=gen, device=dev)
         losses = []
+        t_opt = time.perf_counter()
         for s in range(0, n, cfg.batch_size):
             idx = perm[s: s + cfg.batch_size]
-            loss = _loss(gns, train_t.z_hist[idx], train_t.box_hist[idx], train_t.u[idx],
-                         train_t.z_next[idx], train_t.bp[train_t.ep[idx]], cfg.noise_scale, gen)
+            loss, share = _train_loss(forward, gns, train_t.z_hist[idx], train_t.box_hist[idx],
+                                      train_t.u[idx], train_t.z_next[idx],
+                                      train_t.bp[train_t.ep[idx]], cfg.noise_scale, gen,
+                                      dist_info)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(gns.parameters(), cfg.grad_clip)
             opt.step()
-            losses.append(float(loss.detach()))
+            if dist_info.world > 1:  # the global-batch mean, for the log
+                import torch.distributed as dist
+
+                dist.all_reduce(share)
+            losses.append(float(share))
             state["step"] += 1
+            timing["samples"] += len(range(dist_info.rank, len(idx), dist_info.world))
+        timing["seconds"] += time.perf_counter() - t_opt
         lr = opt.param_groups[0]["lr"]
         sched.step()
         if (epoch + 1) % cfg.eval_every and epoch + 1 != end_epoch:
             continue
         evaluate_and_log(epoch + 1, float(np.mean(losses)), lr)
-        if state["bad"] >= cfg.patience:
+        if _agree(state["bad"] >= cfg.patience, dist_info):
             stopped_early = True
             break
     bar.close()
-    plot_training(rows, out)
     best, best_epoch = state["best"], state["best_epoch"]
-    if best_epoch < 0:  # never evaluated (e.g. resumed at the end): save the current one
-        save_model(model, out, meta_extra)
+    if main:
+        plot_training(rows, out)
+        if best_epoch < 0:  # never evaluated (e.g. resumed at the end): save the current one
+            save_model(model, out, meta_extra)
+    if dist_info.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()  # rank 0 has written the model directory
     from gran_model.model_io import load_model
 
-    best_model = load_model(out, device=cfg.device)
-    (out / "train_summary.json").write_text(json.dumps({
-        "model_id": best_model.model_id, "best_epoch": best_epoch,
-        "best_val_rollout_rmse": best, "epochs_run": epoch + 1 - start_epoch,
-        "stopped_early": stopped_early, "train_episodes": len(train_ids),
-        "val_episodes": len(val_ids), "pca_quality": meta_extra["pca_quality"]}, indent=1))
+    best_model = load_model(out, device=dev)
+    samples_per_s = timing["samples"] / timing["seconds"] if timing["seconds"] > 0 else None
+    if main:
+        (out / "train_summary.json").write_text(json.dumps({
+            "model_id": best_model.model_id, "best_epoch": best_epoch,
+            "best_val_rollout_rmse": best, "epochs_run": epoch + 1 - start_epoch,
+            "stopped_early": stopped_early, "train_episodes": len(train_ids),
+            "val_episodes": len(val_ids), "pca_quality": meta_extra["pca_quality"],
+            "processes": dist_info.world, "train_samples_per_s_per_process": samples_per_s},
+            indent=1))
     epochs_done = int(rows[-1]["epoch"]) if rows else start_epoch
     return TrainResult(best_model, best_model.model_id, best_epoch, best, epochs_done,
                        stopped_early, rows, linear, train_ids, val_ids)
