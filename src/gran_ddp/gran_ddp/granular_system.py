@@ -73,6 +73,12 @@ class GranularSystem:
     also for models that vmap cannot trace) or ``"auto"`` (loop on the CPU, where it was
     3.6x faster for gran_model's GNS over a 90-step horizon; elsewhere vmap, falling back to
     loop if vmap cannot trace the model).
+
+    ``fast``: use the model's fused fast path (``model.fast_path(dtype)``, e.g.
+    gran_model.gnn_fast.FastGNS: same outputs to float rounding) for steps, rollouts (one
+    call per rollout, no Python per step), line-search rollouts (:meth:`rollout_policy`) and
+    Jacobians. None (default): when the model has one; True: required; False: the reference
+    path through ``predict_reduced`` (the baseline of bench/bench_ddp.py).
     """
 
     control_dim = 1
@@ -84,6 +90,7 @@ class GranularSystem:
         dtype: torch.dtype | None = None,
         device: str | torch.device | None = None,
         jacobian_method: str = "auto",
+        fast: bool | None = None,
     ) -> None:
         for attr in ("history", "num_modes", "dt", "predict_reduced"):
             if not hasattr(model, attr):
@@ -105,6 +112,14 @@ class GranularSystem:
         self.device = torch.device(device)
         self.jacobian_method = jacobian_method
         self._A_const, self._B_const = self._constant_blocks()
+        self.fast = None
+        if fast is None or fast:
+            builder = getattr(model, "fast_path", None)
+            if builder is None and fast:
+                raise ValueError(f"fast=True needs a model with fast_path(); "
+                                 f"{type(model).__name__} has none")
+            if builder is not None:
+                self.fast = builder(self.dtype)
 
     # ---------------------------------------------------------------- structure
     def _constant_blocks(self) -> tuple[np.ndarray, np.ndarray]:
@@ -160,6 +175,8 @@ class GranularSystem:
     def step(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Batched transition: ``X`` [B, n], ``U`` [B, 1] -> [B, n] (float64 numpy)."""
         X, U = self._check(X, U)
+        if self.fast is not None:
+            return self.fast.step(X, U[:, 0]).cpu().numpy().astype(np.float64)
         with torch.no_grad():
             out = self.step_torch(self._tensor(X), self._tensor(U))
         return out.cpu().numpy().astype(np.float64)
@@ -175,16 +192,43 @@ class GranularSystem:
     def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """States [N+1, n] from ``x0`` [n] and controls ``U`` [N, 1]."""
         U = np.asarray(U, dtype=np.float64).reshape(-1, 1)
+        if self.fast is not None:
+            x0 = np.asarray(x0, dtype=np.float64).reshape(1, self.state_dim)
+            X = self.fast.rollout(x0, U.reshape(1, -1))[0]
+            X = X.cpu().numpy().astype(np.float64)
+            X[0] = x0[0]  # exact initial state (not rounded to the model dtype)
+            return X
         X = np.empty((U.shape[0] + 1, self.state_dim))
         X[0] = x0
         for k in range(U.shape[0]):
             X[k + 1] = self.f(X[k], U[k], k)
         return X
 
+    def rollout_policy(
+        self, X_bar: np.ndarray, U_bar: np.ndarray, k: np.ndarray, K: np.ndarray,
+        alphas: np.ndarray, lower: np.ndarray | None, upper: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Line-search rollouts of :func:`gran_ddp.ilqr.solve` for all ``alphas`` [S] at once.
+
+        ``u_t = clip(U_bar_t + alpha k_t + K_t (x_t - X_bar_t), lower, upper)``; ``X_bar``
+        [N+1, n + e] may carry e = 1 extra column, the previous control (the control-change
+        augmentation), whose new value is ``u_t``. Returns ``(X [S, N+1, n+e], U [S, N, 1])``
+        float64, or None without a fast path (then the solver steps with :meth:`f_batch`).
+        """
+        if self.fast is None:
+            return None
+        lo = -np.inf if lower is None else float(np.asarray(lower).reshape(-1)[0])
+        hi = np.inf if upper is None else float(np.asarray(upper).reshape(-1)[0])
+        return self.fast.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi)
+
     # ---------------------------------------------------------------- Jacobians
     def model_jacobians(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Model block ``d z_next / dX`` [N, 2m, n] and ``d z_next / du`` [N, 2m, 1]."""
         X, U = self._check(X, U)
+        if self.fast is not None:
+            _, jx, ju = self.fast.jacobians(X, U[:, 0])
+            return (jx.cpu().numpy().astype(np.float64),
+                    ju.cpu().numpy().astype(np.float64)[:, :, None])
         Xt, ut = self._tensor(X), self._tensor(U[:, 0])
         method = self.jacobian_method
         if method == "auto" and self.device.type == "cpu":

@@ -50,6 +50,13 @@ the actual reduction is at least ``armijo`` times the expected reduction
 The first (largest) accepted alpha is taken. With ``line_search_batch = b > 1`` and dynamics
 that provide ``f_batch(X [B, n], U [B, m], k) -> [B, n]``, b step sizes are rolled out
 together in one batched rollout (same choice of alpha; fewer sequential model calls).
+Dynamics that provide ``rollout_policy(X_bar [N+1, n], U_bar [N, m], k [N, m], K [N, m, n],
+alphas [S], lower, upper) -> (X [S, N+1, n], U [S, N, m])`` (or None to decline) roll out the
+b step sizes of a chunk, and every open-loop rollout, in one call with the policy above
+(gran_ddp.granular_system with a fused model: no Python per step); a cost with
+``trajectory_costs(X [S, N+1, n], U [S, N, m]) -> [S]`` is then evaluated vectorised. For the
+control-change augmentation the state carries the previous control as its last m columns and
+``rollout_policy`` sets it to ``u_t``. For m = 1 the box QP is solved in closed form.
 
 Termination (``ILQRResult.termination``), checked after each backward pass, in this order:
 
@@ -77,6 +84,14 @@ stops on ``cost_change``, ``cancelled`` or ``max_iterations`` without the certif
 pass: ``k`` and ``K`` then come from the last backward pass, about the nominal before the
 last accepted step. ``ILQRResult.A``, ``ILQRResult.B`` hold the Jacobians of the last
 evaluation (about the returned nominal when ``ILQRResult.gains_at_nominal``).
+
+Lazy re-linearisation (``ILQROptions.relinearise_every = r > 1``): the Jacobians are
+evaluated after every r-th accepted step only; after the other accepted steps the last ones
+are kept, corrected by :func:`broyden_update` (``jacobian_update="broyden"``) so that the
+linear model is exact along the step just taken. The line search still demands an actual
+decrease of the true cost, so J decreases monotonically; the certifying backward pass then
+uses these Jacobians (``ILQRResult.jacobians_exact`` says whether A, B were evaluated at the
+returned trajectory). r = 1 (default) is plain iLQR.
 
 Penalty on control changes: ``0.5 (u_k - u_{k-1})' W (u_k - u_{k-1})`` for k = 0..N-1 with
 ``u_{-1} = ILQROptions.u_prev``. It is implemented exactly by augmenting the state with the
@@ -106,12 +121,14 @@ __all__ = [
     "ILQRResult",
     "RunningDerivatives",
     "box_qp",
+    "broyden_update",
     "cost_gradient",
     "rollout",
     "shift_jacobians",
     "shift_plan",
     "solve",
     "total_cost",
+    "trajectory_costs",
 ]
 
 
@@ -185,6 +202,8 @@ class ILQROptions:
     max_state_norm: float = 1e8  # a rollout beyond this max-abs state is rejected
     exact_final_gains: bool = True  # False: skip the certifying backward pass (MPC)
     line_search_batch: int = 1  # step sizes rolled out together (needs dynamics.f_batch)
+    relinearise_every: int = 1  # evaluate Jacobians every r-th accepted step (1 = exact)
+    jacobian_update: str = "broyden"  # between evaluations: "broyden" secant update, "none"
     callback: ProgressCallback | None = None
 
     def validated(self, m: int) -> ILQROptions:
@@ -198,6 +217,11 @@ class ILQROptions:
                 f"need 0 <= mu_init <= mu_max and mu_min > 0, got mu_init={self.mu_init}, "
                 f"mu_min={self.mu_min}, mu_max={self.mu_max}"
             )
+        if self.relinearise_every < 1:
+            raise ValueError(f"relinearise_every must be >= 1, got {self.relinearise_every}")
+        if self.jacobian_update not in ("broyden", "none"):
+            raise ValueError(f"jacobian_update must be 'broyden' or 'none', got "
+                             f"{self.jacobian_update!r}")
         if self.line_search_batch < 1:
             raise ValueError(f"line_search_batch must be >= 1, got {self.line_search_batch}")
         if not self.alphas or any(not 0.0 < a <= 1.0 for a in self.alphas):
@@ -258,6 +282,8 @@ class ILQRResult:
     A: np.ndarray | None = None  # [N, n, n] Jacobians of the last evaluation
     B: np.ndarray | None = None  # [N, n, m]
     gains_at_nominal: bool = True  # k, K (and A, B) are about the returned X, U
+    jacobian_evaluations: int = 0  # calls of dynamics.jacobians (jacobians0 not counted)
+    jacobians_exact: bool = True  # A, B were evaluated at the trajectory they belong to
 
     @property
     def horizon(self) -> int:
@@ -280,9 +306,12 @@ class ControlChangeDynamics:
     def f(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         return np.concatenate([self.base.f(x[: self.n0], u, k), u])
 
-    def __getattr__(self, name: str):  # f_batch only where the base dynamics has it
+    def __getattr__(self, name: str):  # f_batch, rollout_policy where the base has them
         if name == "f_batch" and hasattr(self.base, "f_batch"):
             return self._f_batch
+        if name == "rollout_policy" and hasattr(self.base, "rollout_policy"):
+            # the base handles the extra previous-control column (see Dynamics docs)
+            return self.base.rollout_policy
         raise AttributeError(name)
 
     def _f_batch(self, X: np.ndarray, U: np.ndarray, k: int) -> np.ndarray:
@@ -334,6 +363,16 @@ class ControlChangeCost:
         l_ux[:, :, :n0] = d0.l_ux
         l_ux[:, :, n0:] = -self.W
         return RunningDerivatives(l_x, d0.l_u + Wd, l_xx, d0.l_uu + self.W, l_ux)
+
+    def __getattr__(self, name: str):  # trajectory_costs where the base cost has it
+        if name == "trajectory_costs" and hasattr(self.base, "trajectory_costs"):
+            return self._trajectory_costs
+        raise AttributeError(name)
+
+    def _trajectory_costs(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        D = U - X[:, :-1, self.n0:]  # [S, N, m]
+        change = 0.5 * np.einsum("snu,uv,snv->s", D, self.W, D)
+        return self.base.trajectory_costs(X[:, :, : self.n0], U) + change
 
     def terminal_derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         px, pxx = self.base.terminal_derivatives(x[: self.n0])
@@ -436,13 +475,43 @@ def box_qp(
 
 
 def rollout(dynamics: Dynamics, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """Open-loop states ``X`` [N+1, n] from ``x0`` [n] and controls ``U`` [N, m]."""
+    """Open-loop states ``X`` [N+1, n] from ``x0`` [n] and controls ``U`` [N, m].
+
+    Dynamics with ``rollout_policy`` (see :func:`solve`) roll out in one call."""
     N = U.shape[0]
+    batched = _policy_rollouts(dynamics, np.repeat(x0[None], N + 1, 0), U, np.zeros_like(U),
+                               np.zeros((N, U.shape[1], x0.shape[0])), (1.0,), None, None)
+    if batched is not None:
+        return batched[0][0]
     X = np.empty((N + 1, x0.shape[0]))
     X[0] = x0
     for k in range(N):
         X[k + 1] = dynamics.f(X[k], U[k], k)
     return X
+
+
+def _policy_rollouts(dynamics: Dynamics, X: np.ndarray, U: np.ndarray, k_ff: np.ndarray,
+                     K_fb: np.ndarray, alphas: tuple[float, ...], lower: np.ndarray | None,
+                     upper: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """``dynamics.rollout_policy`` if it has one (and it answers), else None."""
+    fn = getattr(dynamics, "rollout_policy", None)
+    if fn is None:
+        return None
+    out = fn(X, U, k_ff, K_fb, np.asarray(alphas, dtype=np.float64), lower, upper)
+    if out is None:
+        return None
+    Xs, Us = out
+    Xs[:, 0] = X[0]  # the exact initial state
+    return Xs, Us
+
+
+def trajectory_costs(cost: Cost, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Total costs [S] of S trajectories ``X`` [S, N+1, n], ``U`` [S, N, m]: vectorised by
+    ``cost.trajectory_costs`` where the cost has it, else :func:`total_cost` per trajectory."""
+    fn = getattr(cost, "trajectory_costs", None)
+    if fn is not None:
+        return np.asarray(fn(X, U), dtype=np.float64)
+    return np.array([total_cost(cost, X[i], U[i]) for i in range(X.shape[0])])
 
 
 def total_cost(cost: Cost, X: np.ndarray, U: np.ndarray) -> float:
@@ -535,7 +604,19 @@ def _backward_pass(
         Quu = d.l_uu[t] + Bt.T @ VxxB
         Qux = d.l_ux[t] + Bt.T @ VxxA
         Quu_reg = Quu + reg
-        if lower is None:
+        if m == 1:  # scalar control: the box QP in closed form (same answer as box_qp)
+            h = float(Quu_reg[0, 0])
+            if not h > 0.0 or not np.isfinite(h):
+                return _Backward(False, k_ff, K_fb, (0.0, 0.0))
+            k0 = -float(Qu[0]) / h
+            Kt = -Qux / h
+            if lower is not None:
+                lo, hi = float(lower[0] - U[t, 0]), float(upper[0] - U[t, 0])
+                if k0 < lo or k0 > hi:  # clamped: no feedback on this step
+                    k0 = lo if k0 < lo else hi
+                    Kt = np.zeros((1, n))
+            kt = np.array([k0])
+        elif lower is None:
             try:
                 c = scipy.linalg.cho_factor(Quu_reg, lower=True, check_finite=False)
             except np.linalg.LinAlgError:
@@ -681,6 +762,26 @@ def shift_jacobians(A: np.ndarray, B: np.ndarray, s: int) -> tuple[np.ndarray, n
     return A[idx], B[idx]
 
 
+def broyden_update(A: np.ndarray, B: np.ndarray, X_old: np.ndarray, U_old: np.ndarray,
+                   X_new: np.ndarray, U_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Secant (Broyden) correction of the Jacobians along a step of the trajectory.
+
+    ``A`` [N, n, n], ``B`` [N, n, m] about ``(X_old [N+1, n], U_old [N, m])``; both
+    trajectories are rollouts of the dynamics, so ``f(x_new_k, u_new_k) - f(x_old_k, u_old_k)
+    = X_new[k+1] - X_old[k+1]``. Per step, with ``w = [dx; du]`` and the residual
+    ``r = X_new[k+1] - X_old[k+1] - A dx - B du``: ``[A, B] += r w' / (w' w)`` (the smallest
+    change of [A, B] that makes the linear model exact along w). Returns new arrays.
+    """
+    dX = X_new[:-1] - X_old[:-1]
+    dU = U_new - U_old
+    df = X_new[1:] - X_old[1:]
+    r = df - np.einsum("kij,kj->ki", A, dX) - np.einsum("kij,kj->ki", B, dU)
+    ww = np.sum(dX * dX, axis=1) + np.sum(dU * dU, axis=1)
+    scale = np.where(ww > 1e-300, 1.0 / np.maximum(ww, 1e-300), 0.0)[:, None]
+    r = r * scale
+    return A + r[:, :, None] * dX[:, None, :], B + r[:, :, None] * dU[:, None, :]
+
+
 def _finish(res: ILQRResult, n0: int, u_prev: np.ndarray | None) -> ILQRResult:
     """Strip the control-change augmentation from a result."""
     if u_prev is None:
@@ -745,6 +846,8 @@ def solve(
     it = 0
     termination = "max_iterations"
     A = B = None
+    X_lin = U_lin = None
+    jac_evals, since_eval, jac_exact = 0, 0, True
     d = None
     Phi_x = Phi_xx = None
     gains_at_nominal = True
@@ -763,8 +866,23 @@ def solve(
             if jacobians0 is not None:
                 A, B = jacobians0
                 jacobians0 = None
+                X_lin, U_lin = X, U
+                since_eval = 0
+                jac_exact = False
+            elif A is not None and since_eval + 1 < o.relinearise_every:
+                # lazy re-linearisation: keep the last Jacobians, corrected by the secant
+                # condition along the accepted step (exact along it for linear rows)
+                since_eval += 1
+                if o.jacobian_update == "broyden":
+                    A, B = broyden_update(A, B, X_lin, U_lin, X, U)
+                X_lin, U_lin = X, U
+                jac_exact = False
             else:
                 A, B = dyn.jacobians(X[:-1], U)
+                jac_evals += 1
+                since_eval = 0
+                X_lin, U_lin = X, U
+                jac_exact = True
             d = cst.running_derivatives(X[:-1], U)
             Phi_x, Phi_xx = cst.terminal_derivatives(X[-1])
             timings["derivatives"] += time.perf_counter() - t0
@@ -801,10 +919,20 @@ def solve(
         t0 = time.perf_counter()
         dV1, dV2 = bw.expected
         accepted = 0.0
-        batch = o.line_search_batch if hasattr(dyn, "f_batch") else 1
+        batch = (o.line_search_batch if hasattr(dyn, "f_batch")
+                 or hasattr(dyn, "rollout_policy") else 1)
         for c0 in range(0, len(o.alphas), batch):
             chunk = o.alphas[c0 : c0 + batch]
-            if batch == 1:
+            fast = _policy_rollouts(dyn, X, U, k_ff, K_fb, chunk, lower, upper)
+            if fast is not None:
+                Xs, Us = fast
+                Js = trajectory_costs(cst, Xs, Us)
+                bad = ~np.all(np.isfinite(Xs), axis=(1, 2))
+                bad |= np.max(np.abs(np.nan_to_num(Xs, nan=np.inf)), axis=(1, 2)) \
+                    > o.max_state_norm
+                Js[bad] = np.inf
+                trials = [(Xs[i], Us[i], float(Js[i])) for i in range(len(chunk))]
+            elif batch == 1:
                 trials = [_forward_pass(dyn, cst, X, U, k_ff, K_fb, chunk[0], lower, upper,
                                         o.max_state_norm)]
             else:
@@ -859,5 +987,7 @@ def solve(
         A=A,
         B=B,
         gains_at_nominal=gains_at_nominal,
+        jacobian_evaluations=jac_evals,
+        jacobians_exact=jac_exact,
     )
     return _finish(res, n0, u_prev)

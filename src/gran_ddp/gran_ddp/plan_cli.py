@@ -12,6 +12,8 @@ import time
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     parser = argparse.ArgumentParser(prog="plan", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", required=True, help="model directory")

@@ -16,6 +16,8 @@ DESCRIPTIONS = {"example1": "steep slope: slow push to +x, hard stop",
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     parser = argparse.ArgumentParser(prog="make_targets", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=str(PRESET_DIR), help="output directory")

@@ -201,6 +201,8 @@ class Player:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     argv = list(sys.argv if argv is None else argv)
     import rclpy
     from rclpy.signals import SignalHandlerOptions

@@ -173,6 +173,8 @@ def drain(executor: Any, rec: BagRecorder, idle_spins: int = 3, limit: float = 2
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     argv = list(sys.argv if argv is None else argv)
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

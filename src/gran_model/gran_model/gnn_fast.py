@@ -46,6 +46,7 @@ from torch import nn
 from torch.func import vjp, vmap
 
 from gran_model.gnn import GNS
+from gran_model.stacked_state import BOX_JACOBIAN
 
 __all__ = ["FastGNS"]
 
@@ -160,10 +161,11 @@ class _Kernel(nn.Module):
             zc = C * blk + torch.arange(2 * m)
             D_next[zc, zc] = 2.0
             D_next[zc - blk, zc] = -1.0
+            c_cur, c_prev, c_u = BOX_JACOBIAN  # box rows: gran_model.stacked_state
             for d in range(2):
-                D_next[C * blk + bx + d, C * blk + bx + d] = 2.0
-                D_next[(C - 1) * blk + bx + d, C * blk + bx + d] = -1.0
-            D_next[n, C * blk + bx] = dt**2
+                D_next[C * blk + bx + d, C * blk + bx + d] = c_cur
+                D_next[(C - 1) * blk + bx + d, C * blk + bx + d] = c_prev
+            D_next[n, C * blk + bx] = c_u * dt**2
             c_next = torch.zeros(n, dtype=f64)
             c_next[zc] = st["acc_mean"].reshape(-1)
             E_acc = torch.zeros(2 * m, n, dtype=f64)
@@ -232,7 +234,7 @@ class _Kernel(nn.Module):
         return z.reshape(X.shape[0], self.m, 2)
 
     def step(self, X: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Stacked transition X_{k+1} [B, n] from X [B, n], u [B] (box: double integrator)."""
+        """Stacked transition X_{k+1} [B, n] from X [B, n], u [B] (box: next_box_coordinate)."""
         xu = torch.cat([X, u.reshape(-1, 1)], 1)
         lin = torch.addmm(self.next_const, xu, self.next_map)  # shift, 2 z_k - z_{k-1}, box
         return torch.addmm(lin, self.accel(xu), self.acc_map)
@@ -251,10 +253,14 @@ class _Kernel(nn.Module):
     def rollout_policy(self, X_bar: torch.Tensor, U_bar: torch.Tensor, k: torch.Tensor,
                        K: torch.Tensor, alphas: torch.Tensor, lower: float, upper: float,
                        extra: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Line-search rollouts of S step sizes at once (see FastGNS.rollout_policy)."""
+        """Line-search rollouts of S step sizes at once (see FastGNS.rollout_policy).
+
+        Policy and states in the dtype of the inputs (float64 from the solver); only the
+        network step runs in the model's dtype."""
         S = alphas.shape[0]
         T = U_bar.shape[0]
         n = self.n
+        dtype = self.next_map.dtype
         x = X_bar[0].expand(S, X_bar.shape[1]).contiguous()
         xs = [x]
         us = []
@@ -262,7 +268,7 @@ class _Kernel(nn.Module):
         for t in range(T):
             u = U_bar[t] + a * k[t] + torch.matmul(x - X_bar[t], K[t].T)  # [S, 1]
             u = torch.clamp(u, lower, upper)
-            xn = self.step(x[:, :n], u[:, 0])
+            xn = self.step(x[:, :n].to(dtype), u[:, 0].to(dtype)).to(x.dtype)
             if extra > 0:
                 xn = torch.cat([xn, u], 1)
             us.append(u)
@@ -452,7 +458,8 @@ class FastGNS:
     def rollout_policy(self, X_bar: np.ndarray, U_bar: np.ndarray, k: np.ndarray,
                        K: np.ndarray, alphas: np.ndarray, lower: float, upper: float
                        ) -> tuple[np.ndarray, np.ndarray]:
-        """iLQR line-search rollouts for S step sizes at once, float64 numpy in and out.
+        """iLQR line-search rollouts for S step sizes at once, float64 numpy in and out
+        (policy and states in float64, the network step in the model's dtype).
 
         u_t = clip(U_bar_t + alpha k_t + K_t (x_t - X_bar_t), lower, upper); the state may
         be augmented with the previous control (x~ = [x, u_{t-1}], n + 1 columns), then the
@@ -470,12 +477,14 @@ class FastGNS:
         if extra not in (0, 1) or U_bar.ndim != 2 or U_bar.shape[1] != 1:
             raise ValueError(f"rollout_policy needs X_bar [T+1, {self.n}(+1)] and U_bar "
                              f"[T, 1], got {X_bar.shape}, {U_bar.shape}")
-        t = self._t
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a, dtype=np.float64), device=self.device)
+
         with torch.no_grad():
             Xs, Us = (self.scripted or self.kernel).rollout_policy(
-                t(X_bar), t(U_bar), t(k), t(K), t(np.asarray(alphas)), float(lower),
-                float(upper), int(extra))
-        return Xs.double().cpu().numpy(), Us.double().cpu().numpy()
+                t(X_bar), t(U_bar), t(k), t(K), t(alphas), float(lower), float(upper),
+                int(extra))
+        return Xs.cpu().numpy(), Us.cpu().numpy()
 
     def jacobians(self, X: torch.Tensor, u: torch.Tensor, method: str = "loop"
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

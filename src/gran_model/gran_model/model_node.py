@@ -29,6 +29,8 @@ SPECS = [
 
 
 def main(args: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     if wants_help(args):
         print(help_text("gran_model model_node", __doc__.strip().splitlines()[0], SPECS))
         return 0

@@ -50,6 +50,8 @@ def build_config(material: str, overrides: list[str]) -> SimConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     parser = argparse.ArgumentParser(prog="generate_dataset", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="dataset directory (created/resumed)")

@@ -14,7 +14,7 @@ def ensure_taichi(arch: str = "cpu", num_threads: int | None = None) -> str:
 
     A later call with the same arch is a no-op. A later call with another arch raises
     RuntimeError, because re-initialising Taichi would invalidate the fields of every live
-    simulator. `num_threads` caps the CPU threads (None: Taichi's default, all cores).
+    simulator. `num_threads` caps the CPU threads (None: gran_common.threads.taichi_threads()).
     Returns the arch in use.
     """
     if arch not in _ARCH:
@@ -26,7 +26,11 @@ def ensure_taichi(arch: str = "cpu", num_threads: int | None = None) -> str:
         return arch
     kwargs: dict[str, object] = {"arch": getattr(ti, _ARCH[arch]), "default_fp": ti.f32,
                                  "log_level": ti.WARN}
-    if num_threads is not None and arch == "cpu":
+    if num_threads is None:  # the process's thread policy (GRAN_TAICHI_THREADS, default 1)
+        from gran_common.threads import taichi_threads
+
+        num_threads = taichi_threads()
+    if arch == "cpu":
         kwargs["cpu_max_num_threads"] = int(num_threads)
     ti.init(**kwargs)
     _STATE["arch"] = arch
