@@ -11,6 +11,12 @@ reachable), stored as an .npz with:
   reference_accels   [N]           the held-out commands of steps C..C+N-1 (m/s^2)
   box_width          []            inner box width (m)
   meta_json          []            JSON: name, description, seed, material, SimConfig dict
+                                   ("config"), simulator version ("simulator"), final box
+                                   position and velocity; suite targets also "split" and
+                                   "motion" (family, direction, parameters; see
+                                   gran_ddp.target_suite)
+
+Every array is plain numeric or a 0-d unicode string: files load with allow_pickle=False.
 
 User targets need only `positions` (and then plan from the preset's initial frames or a
 measured state); the particle count must match the model's PCA.
@@ -145,13 +151,16 @@ def make_target(name: str, accels: np.ndarray, cfg: object, seed: int = 0,
                 width: float | None = None, description: str = "") -> Target:
     """Simulate one episode with `accels` (controlled steps) and return its final frame as a
     target (gran_sim is imported lazily: only target generation needs the simulator)."""
+    from gran_ddp.target_suite import simulator_version
     from gran_sim.episodes import run_episodes
     C1 = cfg.settle_frames
     full = np.concatenate([np.zeros(C1 - 1), np.asarray(accels, dtype=np.float64)])
     w = cfg.scene.box_width if width is None else width
     ep = run_episodes(cfg, full[None], [seed], widths=[w], batch_size=1)[0]
     return Target(name=name, positions=ep.positions[-1], initial_positions=ep.positions[:C1],
-                  initial_box=ep.box_pos[:C1], reference_accels=np.asarray(accels, float),
-                  box_width=float(w),
+                  initial_box=ep.box_pos[:C1], initial_box_vel=ep.box_vel[:C1],
+                  reference_accels=np.asarray(accels, float), box_width=float(w),
                   meta={"description": description, "seed": seed, "material": cfg.material,
-                        "config": cfg.to_dict(), "final_box": ep.box_pos[-1].tolist()})
+                        "config": cfg.to_dict(), "simulator": simulator_version(),
+                        "final_box": ep.box_pos[-1].tolist(),
+                        "final_box_vel": ep.box_vel[-1].tolist()})

@@ -1,7 +1,16 @@
-"""`ros2 run gran_ddp make_targets`: simulate the preset targets (held-out box motions).
+"""`ros2 run gran_ddp make_targets`: simulate targets from held-out box motions.
 
-Writes <out>/example1.npz (steep slope) and <out>/example2.npz (mild slope) and a PNG of
-each; the committed presets live in gran_ddp/targets/ and were made with the defaults.
+Presets (default): writes <out>/example1.npz (steep slope) and <out>/example2.npz (mild
+slope) and a PNG of each; the committed presets live in gran_ddp/targets/ and were made with
+the defaults.
+
+Suite (--suite): the evaluation suite (14 targets of several motion families over the
+design's box widths, plus example1/example2) and the separate tuning set (5 targets) of
+gran_ddp.target_suite, written to <out>/eval/*.npz, <out>/tuning/*.npz and the manifest
+<out>/suite.json (motion, config, seed and simulator version of every target), e.g.
+
+    make_targets --suite --out targets/suite             # all 21 targets
+    make_targets --suite --out /tmp/t --split tuning --only tune_osc --n-particles 200
 """
 from __future__ import annotations
 
@@ -24,15 +33,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--material", default="ngf", choices=["ngf", "dp"])
     parser.add_argument("--n-particles", type=int, default=1000)
     parser.add_argument("--box-width", type=float, default=0.40, help="[m]")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--only", choices=PRESETS, help="make one preset only")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the presets")
+    parser.add_argument("--only", nargs="+", metavar="NAME",
+                        help="make only these targets (preset names, or suite names with "
+                             "--suite)")
+    parser.add_argument("--suite", action="store_true",
+                        help="make the evaluation suite and tuning set instead of the presets")
+    parser.add_argument("--split", default="all", choices=["all", "eval", "tuning"],
+                        help="with --suite: which targets")
+    parser.add_argument("--batch-size", type=int, default=8,
+                        help="with --suite: episodes simulated together")
     args = parser.parse_args(argv)
     from gran_sim.config import SimConfig
     cfg = SimConfig().replace(material=args.material).with_overrides(
         scene={"n_particles": args.n_particles, "box_width": args.box_width})
     out = Path(args.out)
+    if args.suite:
+        return _suite(args, cfg, out)
+    bad = sorted(set(args.only or ()) - set(PRESETS))
+    if bad:
+        parser.error(f"--only {bad}: the presets are {list(PRESETS)} (suite targets need "
+                     "--suite)")
     out.mkdir(parents=True, exist_ok=True)
-    for name in [args.only] if args.only else PRESETS:
+    for name in args.only or PRESETS:
         acc = preset_motion(name, cfg.controlled_steps, cfg.solver.frame_dt)
         tgt = make_target(name, acc, cfg, seed=args.seed, width=args.box_width,
                           description=DESCRIPTIONS[name])
@@ -40,6 +63,26 @@ def main(argv: list[str] | None = None) -> int:
         _plot(tgt, out / f"{name}.png")
         print(f"{name}: {path} ({tgt.num_particles} particles, final box "
               f"{tgt.meta['final_box']})")
+    return 0
+
+
+def _suite(args: argparse.Namespace, cfg: object, out: Path) -> int:
+    from gran_ddp.target_suite import suite_specs, write_suite
+    from gran_ddp.targets import TargetError
+
+    try:
+        specs = suite_specs(args.split, args.only)
+        command = "make_targets " + " ".join(sys.argv[1:] if len(sys.argv) > 1 else [])
+        manifest = write_suite(out, cfg, specs, batch_size=args.batch_size, command=command,
+                               progress=lambda d, t: print(f"  simulated {d}/{t}",
+                                                           flush=True))
+    except TargetError as err:
+        print(f"make_targets: {err}", file=sys.stderr)
+        return 2
+    for e in manifest["targets"]:
+        print(f"{e['split']:6s} {e['name']:18s} width {e['width']:.2f} m  seed {e['seed']}  "
+              f"final box {e['final_box'][0]:.3f} m")
+    print(f"manifest: {out / 'suite.json'} (simulator {manifest['simulator']['sim_version']})")
     return 0
 
 

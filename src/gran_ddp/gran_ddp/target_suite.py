@@ -1,0 +1,335 @@
+"""The evaluation suite of reachable targets and the separate tuning set (issue 12, item 1).
+
+Every target is the final frame of a simulator episode driven by a held-out box motion that
+ends at rest (so it is exactly reachable), from the design's box widths. Motions are written
+as box velocity profiles ``v_0 = 0, v_1, ..., v_N = 0`` at the frame boundaries; the command
+of step k is ``a_k = (v_{k+1} - v_k) / T``, held over the frame as the simulator does, so the
+box ends exactly at rest (``T sum_k a_k = v_N = 0``). Families (parameters in
+:class:`MotionSpec`, frames of T = 1/60 s):
+
+- ``push``: ramp to ``V = a1 n1 T`` toward ``direction`` over n1 frames, stop over n2
+  frames; a hard stop (few frames, |a| near u_max) throws the sand against the wall and
+  leaves a *steep* slope, a soft stop a *mild* one;
+- ``stop_and_go``: a push and stop, ``pause`` frames at rest, the same push and stop again;
+- ``reversal``: ramp to V over n1 frames, reverse to -V over n2 frames, stop over n3 frames;
+- ``oscillation``: ``v(t) = pi f d sin(2 pi f t)`` for ``periods`` full periods of frequency
+  f [Hz]: the box swings by d [m] (peak to peak) toward ``direction`` and returns.
+
+After the motion the box rests for at least ``min_rest`` frames before the final frame (the
+sand settles). :func:`check_motion` refuses a motion that does not end at rest, leaves the
+workspace (the planner's [0.2, 0.8] m from a start at 0.5 m), exceeds |a| <= a_max or rests
+too briefly, naming the violation.
+
+``EVAL_SUITE`` (14 targets, every family and both directions, widths 0.30-0.45 m) and
+``TUNING_SET`` (5 targets, other parameters, widths and seeds) are disjoint: weights and
+defaults are tuned on the tuning set only. The presets example1/example2
+(:func:`gran_ddp.targets.preset_motion`) are written beside the suite.
+
+Files (:func:`write_suite`): ``<out>/<split>/<name>.npz`` (gran_ddp.targets format, loadable
+with ``allow_pickle=False``; meta JSON with the motion, config, seed, split and simulator
+version) and ``<out>/suite.json`` (the manifest).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import subprocess
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gran_ddp.targets import PRESETS, Target, TargetError, preset_motion
+
+__all__ = [
+    "EVAL_SUITE",
+    "FAMILIES",
+    "TUNING_SET",
+    "MotionSpec",
+    "check_motion",
+    "simulate_targets",
+    "simulator_version",
+    "suite_specs",
+    "write_suite",
+]
+
+FAMILIES = ("push", "stop_and_go", "reversal", "oscillation", "preset")
+SPLITS = ("eval", "tuning")
+WORKSPACE = (0.2, 0.8)  # [m] box x range (gran_ddp.costs.CostWeights defaults)
+BOX_START = 0.5  # [m]
+A_MAX = 8.0  # [m/s^2] planner bound |u| <= u_max (presets may exceed it, see below)
+
+
+@dataclass(frozen=True)
+class MotionSpec:
+    """One target's motion. ``params`` by family (a [m/s^2], n [frames], f [Hz], d [m]):
+    push (a1, n1, n2), stop_and_go (a1, n1, n2, pause), reversal (a1, n1, n2, n3),
+    oscillation (f, d, periods), preset (none: ``name`` is example1 / example2)."""
+
+    name: str
+    family: str
+    direction: int  # +1: first toward +x, -1: toward -x
+    params: dict = field(default_factory=dict)
+    width: float = 0.40  # [m] inner box width
+    seed: int = 0  # simulator seed (block jitter)
+    split: str = "eval"
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise TargetError(f"motion {self.name!r}: family {self.family!r} is not one of "
+                              f"{FAMILIES}")
+        if self.direction not in (1, -1):
+            raise TargetError(f"motion {self.name!r}: direction must be +1 or -1, got "
+                              f"{self.direction}")
+        if self.split not in SPLITS:
+            raise TargetError(f"motion {self.name!r}: split {self.split!r} is not one of "
+                              f"{SPLITS}")
+
+    def velocity_profile(self, dt: float) -> np.ndarray:
+        """Box x velocity [m/s] at the frame boundaries of the motion, v[0] = v[-1] = 0."""
+        p, s = self.params, float(self.direction)
+
+        def ramp(v_from: float, v_to: float, frames: int) -> list[float]:
+            return list(v_from + (v_to - v_from) * np.arange(1, frames + 1) / frames)
+
+        if self.family == "push":
+            V = s * p["a1"] * p["n1"] * dt
+            return np.array([0.0, *ramp(0, V, p["n1"]), *ramp(V, 0, p["n2"])])
+        if self.family == "stop_and_go":
+            V = s * p["a1"] * p["n1"] * dt
+            leg = [*ramp(0, V, p["n1"]), *ramp(V, 0, p["n2"])]
+            return np.array([0.0, *leg, *([0.0] * p["pause"]), *leg])
+        if self.family == "reversal":
+            V = s * p["a1"] * p["n1"] * dt
+            return np.array([0.0, *ramp(0, V, p["n1"]), *ramp(V, -V, p["n2"]),
+                             *ramp(-V, 0, p["n3"])])
+        if self.family == "oscillation":
+            f, d, periods = p["f"], p["d"], p["periods"]
+            frames = int(round(periods / (f * dt)))
+            t = np.arange(frames + 1) * dt
+            v = s * math.pi * f * d * np.sin(2 * math.pi * f * t)
+            v[-1] = 0.0
+            return v
+        raise TargetError(f"motion {self.name!r}: family {self.family!r} has no profile")
+
+    def accels(self, steps: int, dt: float) -> np.ndarray:
+        """Commands [steps] [m/s^2] of the controlled steps (the motion, then rest)."""
+        if self.family == "preset":
+            return preset_motion(self.name, steps, dt)
+        v = self.velocity_profile(dt)
+        a = np.diff(v) / dt
+        if a.size > steps:
+            raise TargetError(f"motion {self.name!r} needs {a.size} steps, the episode has "
+                              f"{steps}")
+        return np.concatenate([a, np.zeros(steps - a.size)])
+
+
+def _box(accels: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact box x position and velocity [steps+1] (the simulator's kinematics)."""
+    b = np.empty(accels.size + 1)
+    v = np.empty(accels.size + 1)
+    b[0], v[0] = BOX_START, 0.0
+    for k, a in enumerate(accels):
+        b[k + 1] = b[k] + v[k] * dt + 0.5 * a * dt * dt
+        v[k + 1] = v[k] + a * dt
+    return b, v
+
+
+def check_motion(spec: MotionSpec, accels: np.ndarray, dt: float, min_rest: int = 20,
+                 a_max: float = A_MAX) -> dict:
+    """Check that a motion ends at rest inside the workspace; returns its summary (final
+    speed [m/s], box range [m], peak |a| [m/s^2], rest frames) or raises TargetError."""
+    a = np.asarray(accels, dtype=np.float64)
+    b, v = _box(a, dt)
+    moving = np.flatnonzero(a != 0.0)
+    rest = a.size - (moving[-1] + 1 if moving.size else 0)
+    info = {"final_speed": float(abs(v[-1])), "box_min": float(b.min()),
+            "box_max": float(b.max()), "peak_accel": float(np.max(np.abs(a), initial=0.0)),
+            "rest_frames": int(rest)}
+    problems = []
+    if info["final_speed"] > 1e-9:
+        problems.append(f"ends at {info['final_speed']:.3g} m/s (allowed 0)")
+    if b.min() < WORKSPACE[0] or b.max() > WORKSPACE[1]:
+        problems.append(f"box reaches [{b.min():.3f}, {b.max():.3f}] m (allowed "
+                        f"[{WORKSPACE[0]}, {WORKSPACE[1]}])")
+    if spec.family != "preset" and info["peak_accel"] > a_max + 1e-9:
+        problems.append(f"|a| reaches {info['peak_accel']:.3g} m/s^2 (allowed {a_max})")
+    if rest < min_rest:
+        problems.append(f"rests {rest} frames before the end (need >= {min_rest})")
+    if problems:
+        raise TargetError(f"motion {spec.name!r}: " + "; ".join(problems))
+    return info
+
+
+def _push(name, d, a1, n1, n2, w, seed, split, what):
+    return MotionSpec(name, "push", d, {"a1": a1, "n1": n1, "n2": n2}, w, seed, split, what)
+
+
+EVAL_SUITE: tuple[MotionSpec, ...] = (
+    _push("push_pos_hard", 1, 1.5, 24, 5, 0.30, 101, "eval",
+          "push to +x at 1.5 m/s^2, hard stop (steep slope)"),
+    _push("push_neg_hard", -1, 1.5, 24, 5, 0.35, 102, "eval",
+          "push to -x at 1.5 m/s^2, hard stop (steep slope)"),
+    _push("push_pos_soft", 1, 1.0, 30, 18, 0.40, 103, "eval",
+          "push to +x at 1.0 m/s^2, soft stop (mild slope)"),
+    _push("push_neg_soft", -1, 1.0, 30, 18, 0.45, 104, "eval",
+          "push to -x at 1.0 m/s^2, soft stop (mild slope)"),
+    _push("jab_pos", 1, 6.0, 6, 5, 0.40, 105, "eval", "short hard jab to +x, hard stop"),
+    _push("jab_neg", -1, 6.0, 6, 5, 0.30, 106, "eval", "short hard jab to -x, hard stop"),
+    MotionSpec("stop_go_pos", "stop_and_go", 1, {"a1": 3.0, "n1": 8, "n2": 5, "pause": 10},
+               0.35, 107, "eval", "two pushes to +x with hard stops and a pause"),
+    MotionSpec("reversal_pos", "reversal", 1, {"a1": 2.0, "n1": 15, "n2": 20, "n3": 10},
+               0.40, 108, "eval", "push to +x, reverse to -x, stop"),
+    MotionSpec("reversal_neg", "reversal", -1, {"a1": 3.0, "n1": 10, "n2": 12, "n3": 6},
+               0.45, 109, "eval", "push to -x, reverse hard to +x, stop"),
+    MotionSpec("osc_1hz_large", "oscillation", 1, {"f": 1.0, "d": 0.10, "periods": 1},
+               0.30, 110, "eval", "one 1 Hz swing of 0.10 m toward +x"),
+    MotionSpec("osc_2hz_mid", "oscillation", -1, {"f": 2.0, "d": 0.05, "periods": 2},
+               0.35, 111, "eval", "two 2 Hz swings of 0.05 m toward -x"),
+    MotionSpec("osc_3hz_small", "oscillation", 1, {"f": 3.0, "d": 0.03, "periods": 3},
+               0.40, 112, "eval", "three 3 Hz swings of 0.03 m toward +x"),
+    MotionSpec("osc_1p5hz_large", "oscillation", -1, {"f": 1.5, "d": 0.12, "periods": 1},
+               0.45, 113, "eval", "one 1.5 Hz swing of 0.12 m toward -x"),
+    MotionSpec("osc_2p5hz_tiny", "oscillation", 1, {"f": 2.5, "d": 0.02, "periods": 2},
+               0.30, 114, "eval", "two 2.5 Hz swings of 0.02 m toward +x (low amplitude)"),
+)
+
+TUNING_SET: tuple[MotionSpec, ...] = (
+    _push("tune_push_pos", 1, 1.3, 26, 7, 0.35, 201, "tuning",
+          "push to +x at 1.3 m/s^2, firm stop"),
+    _push("tune_push_neg_soft", -1, 0.8, 32, 14, 0.40, 202, "tuning",
+          "push to -x at 0.8 m/s^2, soft stop"),
+    MotionSpec("tune_reversal", "reversal", 1, {"a1": 2.5, "n1": 12, "n2": 16, "n3": 8},
+               0.30, 203, "tuning", "push to +x, reverse to -x, stop"),
+    MotionSpec("tune_osc", "oscillation", -1, {"f": 1.25, "d": 0.08, "periods": 1},
+               0.45, 204, "tuning", "one 1.25 Hz swing of 0.08 m toward -x"),
+    MotionSpec("tune_stop_go", "stop_and_go", -1, {"a1": 2.5, "n1": 10, "n2": 6, "pause": 8},
+               0.40, 205, "tuning", "two pushes to -x with stops and a pause"),
+)
+
+PRESET_SPECS: tuple[MotionSpec, ...] = (
+    MotionSpec("example1", "preset", 1, {}, 0.40, 0, "eval",
+               "steep slope: slow push to +x, hard stop (-9 m/s^2, above u_max = 8)"),
+    MotionSpec("example2", "preset", 1, {}, 0.40, 0, "eval",
+               "mild slope: slow push to +x, soft stop"),
+)
+assert tuple(s.name for s in PRESET_SPECS) == PRESETS
+
+
+def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[MotionSpec]:
+    """Specs of ``split`` ("eval": the suite and the presets, "tuning", "all"), optionally
+    only those named in ``only``."""
+    if split not in ("eval", "tuning", "all"):
+        raise TargetError(f"split must be 'eval', 'tuning' or 'all', got {split!r}")
+    specs = []
+    if split in ("eval", "all"):
+        specs += [*EVAL_SUITE, *PRESET_SPECS]
+    if split in ("tuning", "all"):
+        specs += list(TUNING_SET)
+    if only:
+        known = {s.name for s in specs}
+        missing = sorted(set(only) - known)
+        if missing:
+            raise TargetError(f"unknown target(s) {missing} in split {split!r}; known: "
+                              f"{sorted(known)}")
+        specs = [s for s in specs if s.name in set(only)]
+    return specs
+
+
+def simulator_version() -> dict:
+    """Provenance of the simulator: ``gran_sim``'s own version hash when it defines one
+    (``gran_sim.SIM_VERSION`` or ``gran_sim.simulator_version()``), the sha256 of its
+    source files, and the git commit of src/gran_sim (with a dirty flag) when in a git
+    checkout."""
+    import gran_sim
+
+    out: dict = {}
+    own = getattr(gran_sim, "SIM_VERSION", None)
+    fn = getattr(gran_sim, "simulator_version", None)
+    if own is None and callable(fn):
+        own = fn()
+    if own is not None:
+        out["sim_version"] = str(own)
+    pkg = Path(gran_sim.__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(pkg.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    out["source_sha256"] = h.hexdigest()
+    try:
+        commit = subprocess.run(["git", "-C", str(pkg), "log", "-1", "--format=%H", "--",
+                                 "."], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(pkg), "status", "--porcelain", "--", "."],
+                               capture_output=True, text=True, timeout=10)
+        if commit.returncode == 0 and commit.stdout.strip():
+            out["git_commit"] = commit.stdout.strip()
+            out["git_dirty"] = bool(dirty.stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    out.setdefault("sim_version", out.get("git_commit", out["source_sha256"][:16]))
+    return out
+
+
+def simulate_targets(cfg: object, specs: Sequence[MotionSpec], batch_size: int = 8,
+                     min_rest: int = 20,
+                     progress: Callable[[int, int], None] | None = None) -> list[Target]:
+    """Simulate every spec's motion (batched, gran_sim imported lazily) and return its final
+    frame as a Target with full provenance in ``meta``."""
+    from gran_sim.episodes import run_episodes
+
+    if not specs:
+        raise TargetError("no motions to simulate")
+    dt = float(cfg.solver.frame_dt)
+    steps = int(cfg.controlled_steps)
+    C1 = int(cfg.settle_frames)
+    motions = [s.accels(steps, dt) for s in specs]
+    checks = [check_motion(s, a, dt, min_rest) for s, a in zip(specs, motions)]
+    full = np.stack([np.concatenate([np.zeros(C1 - 1), a]) for a in motions])
+    eps = run_episodes(cfg, full, [s.seed for s in specs], widths=[s.width for s in specs],
+                       batch_size=batch_size, progress=progress)
+    version = simulator_version()
+    config = cfg.to_dict()
+    targets = []
+    for s, a, chk, ep in zip(specs, motions, checks, eps):
+        meta = {"description": s.description, "seed": s.seed, "split": s.split,
+                "material": cfg.material, "config": config, "simulator": version,
+                "motion": {"family": s.family, "direction": s.direction,
+                           "params": dict(s.params), **chk},
+                "final_box": ep.box_pos[-1].tolist(), "final_box_vel": ep.box_vel[-1].tolist()}
+        targets.append(Target(name=s.name, positions=ep.positions[-1],
+                              initial_positions=ep.positions[:C1], initial_box=ep.box_pos[:C1],
+                              initial_box_vel=ep.box_vel[:C1], reference_accels=a,
+                              box_width=float(s.width), meta=meta))
+    return targets
+
+
+def write_suite(out: str | Path, cfg: object, specs: Sequence[MotionSpec],
+                batch_size: int = 8, command: str = "", min_rest: int = 20,
+                progress: Callable[[int, int], None] | None = None) -> dict:
+    """Simulate ``specs`` and write ``<out>/<split>/<name>.npz`` and ``<out>/suite.json``
+    (the manifest, returned): one entry per target with its file, split, motion, width,
+    seed, and the simulator version, config and command of the run."""
+    out = Path(out)
+    targets = simulate_targets(cfg, specs, batch_size, min_rest, progress)
+    entries = []
+    for spec, tgt in zip(specs, targets):
+        path = out / spec.split / f"{spec.name}.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tgt.save(path)
+        entries.append({"name": spec.name, "file": str(path.relative_to(out)),
+                        "split": spec.split, "description": spec.description,
+                        "width": spec.width, "seed": spec.seed,
+                        "motion": tgt.meta["motion"], "final_box": tgt.meta["final_box"]})
+    manifest = {"format": "gran_ddp.target_suite/1", "command": command,
+                "simulator": targets[0].meta["simulator"], "config": cfg.to_dict(),
+                "frame_dt": float(cfg.solver.frame_dt), "settle_frames": cfg.settle_frames,
+                "controlled_steps": cfg.controlled_steps,
+                "splits": {sp: [e["name"] for e in entries if e["split"] == sp]
+                           for sp in SPLITS},
+                "targets": entries,
+                "specs": [asdict(s) for s in specs]}
+    (out / "suite.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    return manifest
