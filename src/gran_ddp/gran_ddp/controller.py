@@ -28,10 +28,18 @@ class ReplanInfo:
 
 class ClosedLoopController:
     def __init__(self, model: object, cfg: PlannerConfig, mode: str = "feedback",
-                 replan_interval: int = 10, brake_time: float = 0.25) -> None:
+                 replan_interval: int = 1, brake_time: float = 0.25,
+                 mpc_scheme: str = "rti") -> None:
+        """``mpc_scheme``: "rti" (default; one real-time iteration of gran_ddp.rti every
+        ``replan_interval`` steps, 1 = every step) or "replan" (a warm-started plan of
+        ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps)."""
         from gran_ddp.granular_system import GranularSystem
+        if mpc_scheme not in ("rti", "replan"):
+            raise ValueError(f"mpc_scheme must be 'rti' or 'replan', got {mpc_scheme!r}")
         self.model = model
         self.cfg = cfg
+        self.mpc_scheme = mpc_scheme
+        self.rti = None  # gran_ddp.rti.RealTimeIteration while a plan is installed (rti)
         self.layout = GranularSystem(model).layout
         self.dt = float(model.dt)
         self.executor = PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max,
@@ -61,6 +69,18 @@ class ClosedLoopController:
         """Install a plan whose X_bar[0] stacks frames start_step-C..start_step."""
         self.executor.set_plan(StoredPlan.from_result(result, start_step))
         self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
+        self.rti = None
+        if self.mode is ExecutionMode.MPC and self.mpc_scheme == "rti":
+            from gran_ddp.granular_system import GranularSystem
+            from gran_ddp.ilqr import ILQROptions
+            from gran_ddp.planner import mpc_cost_factory
+            from gran_ddp.rti import RealTimeIteration
+
+            self.rti = RealTimeIteration(
+                GranularSystem(self.model), mpc_cost_factory(self.model, target, self.cfg,
+                                                             result),
+                ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max))
+            self.rti.reset(result, start_step)
         self.target = target
         self.start_step = start_step
         self.end_step = start_step + result.horizon - 1
@@ -127,6 +147,18 @@ class ClosedLoopController:
     def _replan(self, step: int, X: np.ndarray) -> None:
         remaining = self.end_step - step + 1
         if remaining < 2 or self.target is None:
+            return
+        if self.rti is not None:  # real-time iteration: one Gauss-Newton step
+            t0 = time.perf_counter()
+            u_prev = self.executor.last_u if self.executor.last_u is not None else np.zeros(1)
+            result = self.rti.tick(step, X, u_prev)
+            if result is None:
+                return
+            end = self.end_step
+            self.executor.set_plan(StoredPlan.from_result(result, step))
+            self.end_step = end
+            self.replans.append(ReplanInfo(step, result.iterations, result.cost,
+                                           time.perf_counter() - t0))
             return
         U0 = self.executor.warm_start(step, remaining)
         t0 = time.perf_counter()

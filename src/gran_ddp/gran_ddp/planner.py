@@ -137,6 +137,37 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
     return result, system, X_goal
 
 
+def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
+                     warm: ILQRResult | None = None):  # noqa: ANN201 - rti.CostFactory
+    """Cost of the MPC re-plans of gran_ddp.rti: ``factory(x0 [n], horizon, shift) ->
+    (cost, control-change weight)``, the same task as :func:`plan` from the measured x0;
+    with hard constraints (``cfg.constrained``) and a constrained ``warm`` plan, its
+    augmented-Lagrangian cost with the multipliers shifted by ``shift`` steps and its
+    penalty (the constraints then act through their last multipliers, as in a re-plan)."""
+    system = GranularSystem(model)
+    w = cfg.weights
+    constraints = None
+    if cfg.constrained and isinstance(warm, al_ilqr.ALResult):
+        constraints = granular_task_constraints(
+            system.layout, system.dt, cfg.terminal_speed,
+            w.workspace_min_x if cfg.workspace_constraint else None,
+            w.workspace_max_x if cfg.workspace_constraint else None)
+        if len(warm.multipliers_stage) != len(constraints.stage) or len(
+                warm.multipliers_terminal) != len(constraints.terminal):
+            constraints = None
+
+    def factory(x0: np.ndarray, horizon: int, shift: int):  # noqa: ANN202
+        X_goal = goal_state(model, target, x0)
+        cost, w_change = build_cost(system.layout, w, X_goal, system.dt, x0=x0)
+        if constraints is not None:
+            stage, terminal = al_ilqr.shift_multipliers(warm, shift, horizon)
+            cost = al_ilqr.AugmentedCost(cost, constraints, stage, terminal,
+                                         max(warm.penalty, cfg.al_penalty_init))
+        return cost, w_change
+
+    return factory
+
+
 def with_overrides(cfg: PlannerConfig, **weights: float) -> PlannerConfig:
     """Copy of cfg with some CostWeights fields replaced."""
     return replace(cfg, weights=replace(cfg.weights, **weights))

@@ -1,0 +1,94 @@
+"""Real-time iteration MPC (gran_ddp.rti) on a tiny learned model whose rollout is the plant."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gran_ddp.controller import ClosedLoopController
+from gran_ddp.ilqr import ILQROptions, broyden_update
+from gran_ddp.planner import PlannerConfig, mpc_cost_factory, plan
+from gran_ddp.rti import RealTimeIteration, RTIOptions
+from gran_ddp.targets import Target
+from tiny_model import make_tiny_model_dir
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from gran_model.model_io import load_model
+    from gran_model.synthetic import make_synthetic_episodes
+    model = load_model(make_tiny_model_dir(tmp_path_factory.mktemp("m") / "model"))
+    ep = make_synthetic_episodes(num_episodes=1, num_particles=40, hidden_modes=3,
+                                 frames=40, seed=3)[0]
+    target = Target(name="synthetic", positions=ep.positions[-1],
+                    initial_positions=ep.positions[:6], initial_box=ep.box_pos[:6],
+                    reference_accels=ep.accel[5:], box_width=0.2)
+    cfg = PlannerConfig(horizon=16, max_iterations=6, u_max=3.0)
+    res, system, _ = plan(model, target, cfg)
+    return model, target, cfg, res, system
+
+
+def test_broyden_update_satisfies_the_secant_condition(setup):
+    _, _, _, res, system = setup
+    X0, U0 = res.X, res.U
+    U1 = U0 + 0.3
+    X1 = system.rollout(X0[0], U1)
+    A, B = system.jacobians(X0[:-1], U0)
+    A2, B2 = broyden_update(A, B, X0, U0, X1, U1)
+    lhs = np.einsum("kij,kj->ki", A2, X1[:-1] - X0[:-1]) + np.einsum("kij,kj->ki", B2, U1 - U0)
+    np.testing.assert_allclose(lhs, X1[1:] - X0[1:], atol=1e-10)
+    # the analytic rows (shift, box integrator) are not touched beyond rounding
+    L = system.layout
+    np.testing.assert_allclose(A2[:, : L.history * L.block], A[:, : L.history * L.block],
+                               atol=1e-9)
+
+
+def test_tick_shifts_starts_at_the_measurement_and_never_loses_to_the_shifted_plan(setup):
+    model, target, cfg, res, system = setup
+    rti = RealTimeIteration(system, mpc_cost_factory(model, target, cfg, res),
+                            ILQROptions(u_lower=-cfg.u_max, u_upper=cfg.u_max),
+                            RTIOptions(refresh=3))
+    rti.reset(res, start_step=5)
+    rng = np.random.default_rng(0)
+    x = res.X[1] + 1e-4 * rng.standard_normal(res.X.shape[1])
+    out = rti.tick(6, x, res.U[0])
+    assert out.horizon == 15 and out.K.shape == (15, 1, system.state_dim)
+    np.testing.assert_allclose(out.X[0], x, atol=0)
+    np.testing.assert_allclose(system.rollout(x, out.U), out.X, atol=1e-6)
+    assert np.all(np.abs(out.U) <= cfg.u_max + 1e-12)
+    assert out.alpha_history[0] in RTIOptions().alphas
+    # three steps were re-linearised exactly at the new nominal
+    A_ex, B_ex = system.jacobians(out.X[:-1], out.U)
+    exact = [k for k in range(15) if np.allclose(rti.A[k], A_ex[k], atol=1e-7)]
+    assert len(exact) >= 3
+    for k in range(16):  # the horizon shrinks toward the plan's end, then ends
+        last = rti.tick(6 + 1 + k, out.X[min(k + 1, out.horizon)], out.U[0])
+        if last is None:
+            break
+    assert last is None and k == 14  # ticks 7..20 had horizons 14..1
+    with pytest.raises(ValueError, match="precedes"):
+        rti.tick(3, x)
+
+
+def test_controller_mpc_runs_one_rti_tick_every_step(setup):
+    model, target, cfg, res, system = setup
+    ctrl = ClosedLoopController(model, cfg, mode="mpc")  # defaults: RTI, every step
+    ctrl.install(res, start_step=5, target=target)
+    x = res.X[0]
+    L = system.layout
+    z, box = L.unstack(x)
+    for j in range(L.num_frames):
+        ctrl.add_state(5 - L.history + j, z[j], box[j])
+    steps = []
+    for s in range(5, 5 + res.horizon):
+        cmd = ctrl.command(s)
+        steps.append(cmd.step)
+        x = system.f(x, cmd.u)
+        z, box = L.unstack(x)
+        ctrl.add_state(s + 1, z[-1], box[-1])
+    assert [r.step for r in ctrl.replans] == list(range(6, 5 + res.horizon - 1))
+    assert all(r.iterations == 1 for r in ctrl.replans)
+    with pytest.raises(ValueError, match="mpc_scheme"):
+        ClosedLoopController(model, cfg, mode="mpc", mpc_scheme="sqp")
