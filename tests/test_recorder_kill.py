@@ -62,8 +62,16 @@ def test_sigkill_keeps_a_gap_free_prefix(tmp_path):
             rec.stop()
             ex.shutdown()
             node.destroy_node()
-    assert not is_complete(bag), "the recorder was killed: it cannot have written metadata"
-    kept = recover_bag(bag)
+    # the recorder's guardian process closes the killed recorder's bag (metadata.yaml and
+    # an MCAP footer) so that a plain rosbags Reader opens it without the project's code
+    deadline = time.monotonic() + 30
+    while not is_complete(bag) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert is_complete(bag), "the guardian did not close the killed recorder's bag"
+    assert list(bag.glob("*.mcap.cutoff")), "the cut-off file is kept beside the bag"
+    assert recover_bag(bag) == -1  # nothing left to recover
+    with Reader(bag) as r:
+        kept = sum(c.msgcount for c in r.connections)
     steps = [m.step for t, _, _, m in read_messages(bag) if t == topics.BOX_STATE]
     required = sum(t <= t_kill - MARGIN_S for t in published)
     assert kept == len(steps)

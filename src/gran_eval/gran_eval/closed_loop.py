@@ -6,11 +6,19 @@ iteration shown), resets the simulator with start=true, runs the episode in lock
 showing progress, closes the bag and evaluates it into a report. Every process gets this
 run's ROS_DOMAIN_ID and loopback-only discovery.
 
+Faults: the children die with this process (PR_SET_PDEATHSIG, also after a SIGKILL of
+closed_loop) and are stopped in reverse order on any exit (Ctrl-C and SIGTERM during the
+clean-up are ignored until it is done); the plan goal is re-sent when its response is lost;
+every failure ends with a one-line reason on stderr and summary.json holding it ("failure"),
+never a traceback (a provisional summary.json says so if closed_loop itself is SIGKILLed).
+`--inject-fault PROC:SIG:STEP` sends a signal to a child mid-episode (fault tests).
+
   ros2 run gran_eval closed_loop --model models/reference --target example1 --out runs/demo
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import signal
@@ -20,30 +28,65 @@ import time
 from pathlib import Path
 
 MODES = {"open_loop": 0, "feedback": 1, "mpc": 2}
+PROCS = ("record", "sim", "model", "ddp")
+
+
+def parse_fault(text: str) -> tuple[str, signal.Signals, int]:
+    """"PROC:SIG:STEP" -> (proc, signal, step); raises ValueError naming what is allowed."""
+    parts = text.split(":")
+    if len(parts) != 3 or parts[0] not in PROCS or parts[1] not in ("KILL", "INT", "TERM"):
+        raise ValueError(f"--inject-fault {text!r}: expected PROC:SIG:STEP with PROC one of "
+                         f"{list(PROCS)} and SIG one of KILL, INT, TERM")
+    try:
+        step = int(parts[2])
+    except ValueError:
+        raise ValueError(f"--inject-fault {text!r}: STEP must be an integer") from None
+    return parts[0], signal.Signals[f"SIG{parts[1]}"], step
+
+
+PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
+
+
+class RunFailed(RuntimeError):
+    """A closed-loop run that cannot go on (the message is the reason for summary.json)."""
+
+
+def die_with_parent() -> None:
+    """In a child before exec: receive SIGTERM when the parent dies, even by SIGKILL
+    (Linux prctl; a no-op where it is unavailable). The node's own SIGTERM handling then
+    shuts it down cleanly (the recorder closes its bag)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 class Proc:
-    """A `ros2 run` child process with its log file."""
+    """A `ros2 run` child process with its log file; it dies with its parent."""
 
     def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict[str, str]) -> None:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = open(self.log_path, "w")  # noqa: SIM115  (closed in stop())
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env,
-                                     start_new_session=True)
+                                     start_new_session=True, preexec_fn=die_with_parent)
 
     def alive(self) -> bool:
         return self.proc.poll() is None
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 30.0) -> int | None:
         if self.alive():
-            os.killpg(self.proc.pid, sig)
             try:
+                os.killpg(self.proc.pid, sig)
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait(10)
-        self._log.close()
+            except ProcessLookupError:
+                pass
+        if not self._log.closed:
+            self._log.close()
         return self.proc.returncode
 
 
@@ -74,7 +117,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-evaluate", action="store_true")
     p.add_argument("--kill-planner-at", type=int, default=-1,
                    help="fault injection: SIGKILL the planner when this step is reached")
+    p.add_argument("--inject-fault", action="append", default=[], metavar="PROC:SIG:STEP",
+                   help="fault injection: send signal SIG (KILL, INT, TERM) to process PROC "
+                   f"({', '.join(PROCS)}) when frame STEP is reached; repeatable")
+    p.add_argument("--goal-attempts", type=int, default=3,
+                   help="send the plan goal up to this many times when its response is lost")
     return p
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,18 +138,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"closed_loop: {out / 'bag'} exists already; choose another --out",
               file=sys.stderr)
         return 2
-    logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    from gran_model.model_io import read_metadata
-    meta = read_metadata(args.model)
-    n = args.n_particles or int(meta.get("num_particles") or meta["pca"]["num_particles"])
+    if args.steps < 1 or args.max_iterations < 0 or args.goal_attempts < 1:
+        print(f"closed_loop: --steps ({args.steps}) and --goal-attempts "
+              f"({args.goal_attempts}) must be >= 1, --max-iterations "
+              f"({args.max_iterations}) >= 0", file=sys.stderr)
+        return 2
     from gran_ddp.targets import TargetError, load_target
+    from gran_model.model_io import ModelLoadError, read_metadata
     try:
+        args.faults = [parse_fault(f) for f in args.inject_fault]
+        if args.kill_planner_at >= 0:
+            args.faults.append(("ddp", signal.SIGKILL, args.kill_planner_at))
+        meta = read_metadata(args.model)
+        n = args.n_particles or int(meta.get("num_particles") or meta["pca"]["num_particles"])
         target = load_target(args.target)
         target.check(n)
-    except TargetError as err:
+    except (ModelLoadError, TargetError, KeyError, TypeError, ValueError) as err:
         print(f"closed_loop: {err}", file=sys.stderr)
         return 2
+    logs = out / "logs"
+    try:
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"closed_loop: cannot create {logs}: {err}", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the run like Ctrl-C
     # the simulator starts from the target's initial frames: same width and seed
     width = target.box_width or 0.4
     seed = int(target.meta.get("seed", 0))
@@ -109,33 +174,56 @@ def main(argv: list[str] | None = None) -> int:
     def ros2run(name: str, *cmd: str) -> None:
         procs[name] = Proc(name, ["ros2", "run", *cmd], logs, env)
 
-    ros2run("record", "gran_eval", "record", "--out", str(out / "bag"))
-    ros2run("sim", "gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={n}",
-            "-p", f"box_width:={width}", "-p", f"seed:={seed}",
-            "-p", f"material:={args.material}", "-p", f"controlled_steps:={args.steps}",
-            "-p", "autostart:=false", "-p", f"command_timeout:={args.command_timeout}")
-    ros2run("model", "gran_model", "model_node", "--ros-args", "-p",
-            f"model_dir:={args.model}")
-    ros2run("ddp", "gran_ddp", "ddp_node", "--ros-args", "-p", f"model_dir:={args.model}",
-            "-p", f"mode:={args.mode}", "-p", f"horizon:={args.steps}",
-            "-p", f"max_iterations:={args.max_iterations}")
     summary: dict = {"mode": args.mode, "target": args.target, "model": args.model,
                      "domain_id": env["ROS_DOMAIN_ID"]}
+    # provisional: what a SIGKILL of closed_loop itself leaves (overwritten at the end)
+    (out / "summary.json").write_text(json.dumps(dict(
+        summary, success=False, failure="closed_loop ended before the run finished (killed "
+        "with SIGKILL?); its children were stopped with it (see logs/)"), indent=1))
     rc = 1
     try:
+        ros2run("record", "gran_eval", "record", "--out", str(out / "bag"))
+        ros2run("sim", "gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={n}",
+                "-p", f"box_width:={width}", "-p", f"seed:={seed}",
+                "-p", f"material:={args.material}", "-p", f"controlled_steps:={args.steps}",
+                "-p", "autostart:=false", "-p", f"command_timeout:={args.command_timeout}")
+        ros2run("model", "gran_model", "model_node", "--ros-args", "-p",
+                f"model_dir:={args.model}")
+        ros2run("ddp", "gran_ddp", "ddp_node", "--ros-args", "-p", f"model_dir:={args.model}",
+                "-p", f"mode:={args.mode}", "-p", f"horizon:={args.steps}",
+                "-p", f"max_iterations:={args.max_iterations}")
         rc = _drive(args, procs, summary, t_start)
+    except KeyboardInterrupt as why:
+        summary["failure"] = f"interrupted ({why or 'SIGINT'})"
+        rc = 130
+    except (RunFailed, TimeoutError, OSError) as err:
+        summary["failure"] = str(err)
+    except Exception as err:  # noqa: BLE001 - reported in summary.json, not as a traceback
+        summary["failure"] = f"{type(err).__name__}: {err}"
     finally:
+        # a second Ctrl-C / SIGTERM must not cut the clean-up short (orphans, open bag)
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN), \
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         for name in ("ddp", "model", "sim", "record"):
             if name in procs:
                 procs[name].stop()
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
         summary["wall_time_s"] = round(time.monotonic() - t_start, 1)
+        summary["exit_codes"] = {k: p.proc.returncode for k, p in procs.items()}
     if rc == 0 and not args.no_evaluate:
         from gran_eval.evaluate_cli import main as evaluate
         rc = evaluate([str(out / "bag"), "--target", args.target, "--model", args.model,
                        "--out", str(out / "report")])
         summary["report"] = str(out / "report")
+        if rc != 0:
+            summary["failure"] = f"evaluation failed (exit code {rc})"
+    summary["success"] = rc == 0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary))
+    if "failure" in summary:
+        print(f"closed_loop: {summary['failure']} (logs in {logs}, summary in "
+              f"{out / 'summary.json'})", file=sys.stderr)
     return rc
 
 
@@ -154,20 +242,30 @@ def _drive(args, procs, summary, t_start) -> int:
     node = rclpy.create_node("closed_loop_driver")
     states: dict[int, BoxState] = {}
     commands: dict[int, BoxCommand] = {}
-    node.create_subscription(BoxState, topics.BOX_STATE, lambda m: states.__setitem__(m.step, m),
+    last = 5 + args.steps  # settle_frames - 1 + N
+
+    def keep(table, m) -> None:  # a stray message with an absurd step cannot end the run
+        if 0 <= m.step <= last:
+            table[m.step] = m
+
+    node.create_subscription(BoxState, topics.BOX_STATE, lambda m: keep(states, m),
                              qos(topics.BOX_STATE, 200))
-    node.create_subscription(BoxCommand, topics.BOX_COMMAND,
-                             lambda m: commands.__setitem__(m.step, m),
+    node.create_subscription(BoxCommand, topics.BOX_COMMAND, lambda m: keep(commands, m),
                              qos(topics.BOX_COMMAND, 200))
     deadline = t_start + args.timeout
 
-    def spin_until(cond, what: str, limit: float | None = None) -> None:
+    def spin_until(cond, what: str, limit: float | None = None,
+                   tolerate: tuple[str, ...] = ()) -> None:
+        """Spin until cond(); fail if a process not in `tolerate` exits (the simulator
+        brakes without the model or planner, so the episode can still finish)."""
         end = min(deadline, time.monotonic() + (limit or args.timeout))
         while not cond():
             for p in procs.values():
-                if not p.alive() and p.name != "ddp":
-                    raise RuntimeError(f"{p.name} exited (code {p.proc.returncode}) while "
-                                       f"{what}; see {p.log_path}")
+                if not p.alive() and p.name in tolerate:
+                    summary.setdefault("exited", {})[p.name] = p.proc.returncode
+                elif not p.alive():
+                    raise RunFailed(f"{p.name} exited (code {p.proc.returncode}) while "
+                                    f"{what}; see {p.log_path}")
             if time.monotonic() > end:
                 raise TimeoutError(f"timed out while {what}")
             rclpy.spin_once(node, timeout_sec=0.05)
@@ -188,18 +286,34 @@ def _drive(args, procs, summary, t_start) -> int:
 
         goal = PlanToTarget.Goal(target=args.target, mode=MODES[args.mode],
                                  horizon=args.steps, max_iterations=args.max_iterations)
-        send = client.send_goal_async(goal, feedback_callback=on_feedback)
-        spin_until(send.done, "sending the plan goal", 60)
-        handle = send.result()
-        if not handle.accepted:
-            bar.close()
-            raise RuntimeError("the planner refused the goal (see logs/ddp.log)")
-        res = handle.get_result_async()
-        spin_until(res.done, "planning", 600)
+        result = None
+        for attempt in range(1, args.goal_attempts + 1):
+            send = client.send_goal_async(goal, feedback_callback=on_feedback)
+            try:
+                spin_until(send.done, "sending the plan goal", 30)
+            except TimeoutError:
+                print(f"plan goal response lost (attempt {attempt}); sending it again",
+                      flush=True)
+                continue
+            handle = send.result()
+            if not handle.accepted:
+                bar.close()
+                raise RunFailed("the planner refused the goal (see logs/ddp.log)")
+            res = handle.get_result_async()
+            try:
+                spin_until(res.done, "planning", 600)
+            except TimeoutError:
+                print(f"plan result lost (attempt {attempt}); sending the goal again",
+                      flush=True)
+                continue
+            result = res.result().result
+            break
         bar.close()
-        result = res.result().result
+        if result is None:
+            raise RunFailed(f"no plan after {args.goal_attempts} goal attempts")
+        summary["goal_attempts"] = attempt
         if not result.success:
-            raise RuntimeError(f"planning failed: {result.message}")
+            raise RunFailed(f"planning failed: {result.message}")
         print(result.message, flush=True)
         summary["plan"] = {"iterations": result.plan.iterations,
                            "final_cost": result.plan.final_cost,
@@ -215,18 +329,21 @@ def _drive(args, procs, summary, t_start) -> int:
         fut = reset.call_async(ResetSim.Request(start=True))
         spin_until(fut.done, "resetting the simulator", 60)
         if not fut.result().success:
-            raise RuntimeError(f"simulator reset refused: {fut.result().message}")
+            raise RunFailed(f"simulator reset refused: {fut.result().message}")
         summary["episode_id"] = fut.result().episode_id
-        last = 5 + args.steps  # settle_frames - 1 + N
         ep = tqdm(total=last, desc=f"episode ({args.mode})", unit="frame")
-        killed = False
         while True:
-            spin_until(lambda: bool(states) and max(states) > ep.n, "running the episode")
+            spin_until(lambda: bool(states) and max(states) > ep.n, "running the episode",
+                       tolerate=("ddp", "model"))
             ep.update(max(states) - ep.n)
-            if (args.kill_planner_at >= 0 and not killed and max(states) >= args.kill_planner_at):
-                procs["ddp"].proc.send_signal(signal.SIGKILL)
-                killed = True
-                summary["planner_killed_at"] = max(states)
+            for fault in [f for f in args.faults if max(states) >= f[2]]:
+                name, sig, _ = fault
+                args.faults.remove(fault)
+                procs[name].proc.send_signal(sig)
+                summary.setdefault("faults", []).append(
+                    {"process": name, "signal": sig.name, "frame": max(states)})
+                if name == "ddp" and sig == signal.SIGKILL:
+                    summary["planner_killed_at"] = max(states)
             if max(states) >= last:
                 break
         ep.close()

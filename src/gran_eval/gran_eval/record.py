@@ -8,6 +8,8 @@ project topic (gran_common.topics.TOPIC_TYPES); `--all-discovered` adds every to
 graph. QoS and log times: see gran_eval.recording. On SIGINT / SIGTERM (after taking the
 messages already queued), after `--duration` seconds or `--max-messages` messages it closes
 the bag (metadata written) and prints a count per topic. Exit status 0 on a clean close.
+If the recorder is killed (SIGKILL), its guardian process (gran_common.bag_guardian) closes
+the bag for it, so that a plain rosbags Reader opens it.
 
 Start-up protocol for callers: the line `record: recording N topics into BAG` means the
 subscriptions exist and signals are handled; `record: matched TOPIC: K publisher(s)` is printed
@@ -176,14 +178,27 @@ def main(argv: list[str] | None = None) -> int:
     from gran_common.threads import apply_thread_policy
     apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     argv = list(sys.argv if argv is None else argv)
+    from rclpy.utilities import remove_ros_args
+
+    from gran_common import bag_guardian
+    args = parse_args(remove_ros_args(argv)[1:])
+    guardian = bag_guardian.start(args.out)
+    try:
+        return _record(args, argv)
+    finally:
+        guardian.stdin.close()  # the guardian sees EOF: a closed bag is left as it is
+        try:
+            guardian.wait(10)
+        except Exception:  # noqa: BLE001 - it finishes on its own
+            pass
+
+
+def _record(args: argparse.Namespace, argv: list[str]) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-    from rclpy.utilities import remove_ros_args
 
     from gran_eval.rosio import StopFlag
-
-    args = parse_args(remove_ros_args(argv)[1:])
     stop = StopFlag()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     try:
