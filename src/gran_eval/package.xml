@@ -12,6 +12,8 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>gran_msgs</exec_depend>
   <exec_depend>gran_common</exec_depend>
+  <!-- gran_model.pca and gran_model.stacked_state only: numpy modules, no torch import -->
+  <exec_depend>gran_model</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

@@ -44,6 +44,8 @@ import numpy as np
 from gran_common import topics
 from gran_common.bagio import cloud_positions, read_messages
 from gran_eval import metrics
+from gran_model.pca import PCABasis
+from gran_model.stacked_state import StackedLayout
 
 MODE_NAMES = {0: "open_loop", 1: "feedback", 2: "mpc", 3: "safe", 4: "scripted"}
 PAIRS = {"A_D": ("A", "D"), "B_C": ("B", "C"), "A_B": ("A", "B"), "C_D": ("C", "D"),
@@ -59,60 +61,33 @@ class EvaluationError(ValueError):
 # --------------------------------------------------------------------------------------------
 # PCA basis and target
 
-@dataclass
-class Basis:
-    """A PCA basis: mean [n] (m) and loading matrix W [n, m_modes] (orthonormal columns)."""
-
-    mean: np.ndarray
-    W: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.mean = np.asarray(self.mean, dtype=np.float64)
-        self.W = np.asarray(self.W, dtype=np.float64)
-        if self.mean.ndim != 1 or self.W.ndim != 2 or self.W.shape[0] != self.mean.shape[0]:
-            raise EvaluationError(f"PCA basis needs mean [n] and W [n, m]; got mean "
-                                  f"{self.mean.shape}, W {self.W.shape}")
-
-    @property
-    def num_particles(self) -> int:
-        return int(self.mean.shape[0])
-
-    @property
-    def num_modes(self) -> int:
-        return int(self.W.shape[1])
-
-    def project(self, q: np.ndarray) -> np.ndarray:
-        """q [..., n, 2] -> z [..., m, 2] = W^T (q - mu)."""
-        q = np.asarray(q, dtype=np.float64)
-        if q.shape[-2:] != (self.num_particles, 2):
-            raise EvaluationError(f"cannot project a cloud of shape {q.shape}: the basis has "
-                                  f"{self.num_particles} particles")
-        return np.einsum("...nd,nm->...md", q - self.mean[:, None], self.W)
-
-    def reconstruct(self, z: np.ndarray) -> np.ndarray:
-        """z [..., m, 2] -> q [..., n, 2] = W z + mu."""
-        z = np.asarray(z, dtype=np.float64)
-        if z.shape[-2:] != (self.num_modes, 2):
-            raise EvaluationError(f"cannot reconstruct reduced coordinates of shape {z.shape}: "
-                                  f"the basis has {self.num_modes} modes")
-        return np.einsum("...md,nm->...nd", z, self.W) + self.mean[:, None]
+# The one PCA projection of the project is gran_model.pca.PCABasis (numpy only: importing it
+# does not import torch); ``Basis`` is its name here.
+Basis = PCABasis
 
 
-def as_basis(obj: Any) -> Basis | None:
-    """Basis from None, a Basis, an object with `mean` and `W` (gran_model's PCABasis), or a
-    mapping with keys "mean" and "W"."""
-    if obj is None or isinstance(obj, Basis):
+def _basis(mean: Any, W: Any, eigenvalues: Any = None) -> PCABasis:
+    try:
+        return PCABasis(mean, W, eigenvalues)
+    except ValueError as exc:
+        raise EvaluationError(f"PCA basis: {exc}") from exc
+
+
+def as_basis(obj: Any) -> PCABasis | None:
+    """PCABasis from None, a PCABasis, an object with `mean` and `W`, or a mapping with keys
+    "mean" and "W" (optional "eigenvalues")."""
+    if obj is None or isinstance(obj, PCABasis):
         return obj
     if isinstance(obj, Mapping):
         if "mean" in obj and "W" in obj:
-            return Basis(obj["mean"], obj["W"])
+            return _basis(obj["mean"], obj["W"], obj.get("eigenvalues"))
         raise EvaluationError(f"a PCA mapping needs keys 'mean' and 'W', got {sorted(obj)}")
     if hasattr(obj, "mean") and hasattr(obj, "W"):
-        return Basis(obj.mean, obj.W)
+        return _basis(obj.mean, obj.W, getattr(obj, "eigenvalues", None))
     raise EvaluationError(f"cannot use {type(obj).__name__} as a PCA basis (needs mean and W)")
 
 
-def load_basis(path: str | Path) -> Basis:
+def load_basis(path: str | Path) -> PCABasis:
     """PCA basis from a model directory (metadata.json, key "pca"), a JSON file (the "pca"
     dict or one with "mean" and "W") or an .npz with arrays mean and W."""
     path = Path(path)
@@ -125,7 +100,8 @@ def load_basis(path: str | Path) -> Basis:
         with np.load(path, allow_pickle=False) as data:
             if "mean" not in data or "W" not in data:
                 raise EvaluationError(f"{path}: needs arrays 'mean' and 'W', has {data.files}")
-            return Basis(data["mean"], data["W"])
+            eig = data["eigenvalues"] if "eigenvalues" in data else None
+            return _basis(data["mean"], data["W"], eig if eig is not None and eig.size else None)
     try:
         meta = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -133,7 +109,7 @@ def load_basis(path: str | Path) -> Basis:
     src = meta.get("pca", meta) if isinstance(meta, dict) else None
     if not isinstance(src, dict) or "mean" not in src or "W" not in src:
         raise EvaluationError(f"{path}: no PCA basis (a 'pca' entry or keys 'mean' and 'W')")
-    return Basis(src["mean"], src["W"])
+    return _basis(src["mean"], src["W"], src.get("eigenvalues"))
 
 
 @dataclass
@@ -142,7 +118,7 @@ class Target:
 
     positions: np.ndarray
     name: str = ""
-    basis: Basis | None = None
+    basis: PCABasis | None = None
 
     def __post_init__(self) -> None:
         self.positions = np.asarray(self.positions, dtype=np.float64)
@@ -176,7 +152,7 @@ def load_target(path: str | Path) -> Target:
             if "positions" not in data:
                 raise EvaluationError(f"{path}: needs an array 'positions' [n, 2], has "
                                       f"{data.files}")
-            basis = Basis(data["mean"], data["W"]) if "mean" in data and "W" in data else None
+            basis = _basis(data["mean"], data["W"]) if "mean" in data and "W" in data else None
             name = str(data["name"]) if "name" in data else path.stem
             if "meta_json" in data:
                 try:
@@ -203,15 +179,16 @@ def load_target(path: str | Path) -> Target:
 
 def newest_block(X: np.ndarray, num_modes: int, history: int) -> tuple[np.ndarray, np.ndarray]:
     """Split the newest frame of stacked states X [..., n] (n = (C+1)(2m+2), oldest block
-    first) into reduced coordinates [..., m, 2] and box position [..., 2]."""
+    first; layout of gran_model.stacked_state) into reduced coordinates [..., m, 2] and the
+    box coordinate p [..., 2] (= the box position for a box at rest)."""
     X = np.asarray(X, dtype=np.float64)
-    bs = 2 * num_modes + 2
-    if X.shape[-1] != (history + 1) * bs:
+    try:
+        z, box = StackedLayout(num_modes, history).unstack(X)
+    except ValueError as exc:
         raise EvaluationError(f"stacked state has length {X.shape[-1]}; (C+1)(2m+2) = "
-                              f"{(history + 1) * bs} for C={history}, m={num_modes}")
-    block = X[..., history * bs:(history + 1) * bs]
-    return (block[..., :2 * num_modes].reshape(*X.shape[:-1], num_modes, 2),
-            block[..., 2 * num_modes:])
+                              f"{(history + 1) * (2 * num_modes + 2)} for C={history}, "
+                              f"m={num_modes} ({exc})") from exc
+    return z[..., -1, :, :], box[..., -1, :]
 
 
 @dataclass
@@ -249,8 +226,10 @@ class PlanRecord:
                             self.history)
 
     def nominal_box_x(self) -> np.ndarray:
-        """[N+1] nominal box x (m) of frames start_step .. end_step."""
-        return newest_block(self.nominal_states, self.num_modes, self.history)[1][:, 0]
+        """[N+1] nominal box position x (m) of frames start_step .. end_step (exact read-out
+        b = (p_C + p_{C-1}) / 2 of the box coordinates, gran_model.stacked_state)."""
+        L = StackedLayout(self.num_modes, self.history)
+        return L.box_position(np.asarray(self.nominal_states, dtype=np.float64))[:, 0]
 
 
 @dataclass

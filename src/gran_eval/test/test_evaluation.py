@@ -163,7 +163,8 @@ def test_basis_projection_round_trip():
     z = basis.project(A)
     assert z.shape == (M, 2)
     np.testing.assert_allclose(basis.project(basis.reconstruct(z)), z, atol=1e-14)
-    with pytest.raises(EvaluationError, match="29 particles|30 particles"):
+    # the projection is gran_model.pca.PCABasis (ValueError; EvaluationError subclasses it)
+    with pytest.raises(ValueError, match="29 particles|30 particles"):
         basis.project(A[:29])
 
 

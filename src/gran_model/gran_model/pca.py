@@ -30,10 +30,13 @@ from typing import Any
 
 import numpy as np
 
-try:  # torch is optional for the PCA itself; project/reconstruct accept tensors if present
-    import torch
-except ImportError:  # pragma: no cover - torch is a project dependency
-    torch = None  # type: ignore[assignment]
+# This module is the one PCA projection of the project (gran_eval uses it for bag
+# evaluation): it imports numpy only. project/reconstruct also accept torch tensors; torch is
+# imported lazily, only when a tensor is passed.
+
+
+def _is_tensor(x: Any) -> bool:
+    return type(x).__module__.split(".")[0] == "torch" and hasattr(x, "detach")
 
 PCA_FORMAT = "gran_model.pca/1"
 
@@ -80,7 +83,8 @@ class PCABasis:
         mean: [n_n] mean mu over all x and y rows (m).
         W: [n_n, n_modes] loading matrix, orthonormal columns.
         eigenvalues: [r] all eigenvalues of S in descending order (r = min(n_n, 2 m_o)
-            as computed; m^2), used for the cumulative variance curve.
+            as computed; m^2), used for the cumulative variance curve; None when the basis
+            was given by mean and W only (then the variance methods raise ValueError).
         num_frames: m_o, number of frames the basis was fitted on.
     """
 
@@ -88,12 +92,13 @@ class PCABasis:
         self,
         mean: np.ndarray,
         W: np.ndarray,
-        eigenvalues: np.ndarray,
+        eigenvalues: np.ndarray | None = None,
         num_frames: int = 0,
     ) -> None:
         mean = np.asarray(mean, dtype=np.float64)
         W = np.asarray(W, dtype=np.float64)
-        eigenvalues = np.asarray(eigenvalues, dtype=np.float64)
+        if eigenvalues is not None:
+            eigenvalues = np.asarray(eigenvalues, dtype=np.float64)
         if mean.ndim != 1:
             raise ValueError(f"PCA mean must be 1-D [n_particles], got shape {mean.shape}")
         if W.ndim != 2 or W.shape[0] != mean.shape[0]:
@@ -102,7 +107,10 @@ class PCABasis:
             )
         if W.shape[1] < 1 or W.shape[1] > W.shape[0]:
             raise ValueError(f"PCA n_modes must be in 1..{W.shape[0]}, got {W.shape[1]}")
-        if eigenvalues.ndim != 1 or eigenvalues.shape[0] < W.shape[1]:
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(W))):
+            raise ValueError("PCA mean and W must be finite")
+        if eigenvalues is not None and (eigenvalues.ndim != 1
+                                        or eigenvalues.shape[0] < W.shape[1]):
             raise ValueError(
                 f"PCA eigenvalues must be 1-D with at least n_modes={W.shape[1]} entries, "
                 f"got shape {eigenvalues.shape}"
@@ -124,8 +132,15 @@ class PCABasis:
         """n_modes (m), number of reduced particles."""
         return int(self.W.shape[1])
 
+    def _eigenvalues(self) -> np.ndarray:
+        if self.eigenvalues is None:
+            raise ValueError("this PCA basis has no eigenvalues (it was given by mean and W "
+                             "only): the variance fractions are unknown")
+        return self.eigenvalues
+
     def explained_variance_ratio(self) -> np.ndarray:
         """[r] lambda_i / sum_j lambda_j (descending)."""
+        self._eigenvalues()
         total = float(np.sum(self.eigenvalues))
         if total <= 0.0:
             return np.zeros_like(self.eigenvalues)
@@ -142,6 +157,8 @@ class PCABasis:
 
     # ------------------------------------------------------------------ mapping
     def _torch_params(self, like: Any) -> tuple[Any, Any]:
+        import torch  # only reached with tensor inputs
+
         key = (like.dtype, like.device)
         if key not in self._torch_cache:
             self._torch_cache[key] = (
@@ -159,11 +176,14 @@ class PCABasis:
         Returns:
             z: [..., n_modes, 2] reduced-particle coordinates (same array type).
         """
-        if q.shape[-2:] != (self.num_particles, 2):
+        if tuple(q.shape[-2:]) != (self.num_particles, 2):
             raise ValueError(
-                f"project expects [..., {self.num_particles}, 2], got {tuple(q.shape)}"
+                f"project expects [..., {self.num_particles}, 2] (the basis has "
+                f"{self.num_particles} particles), got {tuple(q.shape)}"
             )
-        if torch is not None and isinstance(q, torch.Tensor):
+        if _is_tensor(q):
+            import torch
+
             mean, W = self._torch_params(q)
             return torch.einsum("...nd,nm->...md", q - mean[:, None], W)
         q = np.asarray(q, dtype=np.float64)
@@ -178,11 +198,14 @@ class PCABasis:
         Returns:
             q: [..., n_n, 2] reconstructed positions (m).
         """
-        if z.shape[-2:] != (self.num_modes, 2):
+        if tuple(z.shape[-2:]) != (self.num_modes, 2):
             raise ValueError(
-                f"reconstruct expects [..., {self.num_modes}, 2], got {tuple(z.shape)}"
+                f"reconstruct expects [..., {self.num_modes}, 2] (the basis has "
+                f"{self.num_modes} modes), got {tuple(z.shape)}"
             )
-        if torch is not None and isinstance(z, torch.Tensor):
+        if _is_tensor(z):
+            import torch
+
             mean, W = self._torch_params(z)
             return torch.einsum("...md,nm->...nd", z, W) + mean[:, None]
         z = np.asarray(z, dtype=np.float64)
@@ -217,12 +240,13 @@ class PCABasis:
             "num_frames": self.num_frames,
             "mean": self.mean.tolist(),
             "W": self.W.tolist(),
-            "eigenvalues": self.eigenvalues.tolist(),
+            "eigenvalues": None if self.eigenvalues is None else self.eigenvalues.tolist(),
         }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PCABasis:
-        """Inverse of to_dict; raises ValueError on a wrong format or shapes."""
+        """Inverse of to_dict (``eigenvalues`` may be null: unknown); raises ValueError on a
+        wrong format or shapes."""
         if not isinstance(data, dict):
             raise ValueError(f"PCA data must be a dict, got {type(data).__name__}")
         if data.get("format") != PCA_FORMAT:
@@ -240,7 +264,8 @@ class PCABasis:
         """Write mean, W, eigenvalues, num_frames to an .npz file."""
         np.savez(
             Path(path), format=np.array(PCA_FORMAT), mean=self.mean, W=self.W,
-            eigenvalues=self.eigenvalues, num_frames=np.array(self.num_frames),
+            eigenvalues=np.zeros(0) if self.eigenvalues is None else self.eigenvalues,
+            num_frames=np.array(self.num_frames),
         )
 
     @classmethod
@@ -253,7 +278,9 @@ class PCABasis:
             fmt = str(data["format"]) if "format" in data else None
             if fmt != PCA_FORMAT:
                 raise ValueError(f"{path}: PCA format must be {PCA_FORMAT!r}, got {fmt!r}")
-            return cls(data["mean"], data["W"], data["eigenvalues"], int(data["num_frames"]))
+            eig = data["eigenvalues"]
+            return cls(data["mean"], data["W"], eig if eig.size else None,
+                       int(data["num_frames"]))
 
 
 def fit_pca(
