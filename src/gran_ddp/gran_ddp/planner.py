@@ -36,6 +36,9 @@ class PlannerConfig:
     u_max: float = 8.0                # [m/s^2] |u| bound (box-constrained DDP)
     rel_cost_tol: float = 1e-4        # stop when the relative cost change is below
     line_search_batch: int = 4        # step sizes rolled out together in one batch
+    # Jacobians every r-th accepted step, Broyden-corrected in between (gran_ddp.ilqr; 1 =
+    # exact iLQR; bench/bench_ddp.py's "new" plan uses 3)
+    relinearise_every: int = 1
     # R = 0.1 s^4/m^2: with the terminal weight Q = 1e3 1/m^2 this keeps the Gauss-Newton
     # steps inside the region where the learned model is accurate (R = 1e-4 gave accepted
     # step sizes of 1/64 .. 1/32 and a 10x slower cost decrease on the reference model).
@@ -44,7 +47,8 @@ class PlannerConfig:
     # line searches over all outer iterations.
     terminal_speed: float | None = 0.02   # [m/s] |v_N| bound; None: no terminal constraint
     workspace_constraint: bool = True     # box x within the weights' workspace, every step
-    constraint_tol: float = 1e-3          # [m/s, m] largest violation accepted on the model
+    constraint_tol: float = 1e-3          # [m/s, m] accepted violation; the bounds are
+                                          # tightened by it (see plan)
     al_outer_iterations: int = 8          # cap on multiplier updates
     al_inner_iterations: int = 4          # line-search cap of one inner solve
     al_penalty_init: float = 1.0e3        # mu_0 [cost units per (m/s)^2 or m^2]
@@ -57,6 +61,13 @@ class PlannerConfig:
             raise ValueError(f"u_max = {self.u_max} must be > 0")
         if self.terminal_speed is not None and not self.terminal_speed >= 0:
             raise ValueError(f"terminal_speed = {self.terminal_speed} must be >= 0 m/s or None")
+        if not self.constraint_tol > 0:
+            raise ValueError(f"constraint_tol = {self.constraint_tol} must be > 0")
+        w = self.weights
+        if self.workspace_constraint and not (w.workspace_max_x - w.workspace_min_x
+                                              > 2 * self.constraint_tol):
+            raise ValueError(f"workspace [{w.workspace_min_x}, {w.workspace_max_x}] m must be "
+                             f"wider than 2 constraint_tol = {2 * self.constraint_tol} m")
         if self.al_inner_iterations < 1:
             raise ValueError(f"al_inner_iterations = {self.al_inner_iterations} must be >= 1")
 
@@ -113,15 +124,19 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
     opts = ILQROptions(max_iterations=cfg.max_iterations if max_iterations is None
                        else max_iterations, rel_cost_tol=cfg.rel_cost_tol,
                        u_lower=-cfg.u_max, u_upper=cfg.u_max, control_change_weight=w_change,
-                       line_search_batch=cfg.line_search_batch, callback=callback)
+                       line_search_batch=cfg.line_search_batch, callback=callback,
+                       relinearise_every=cfg.relinearise_every)
     U0 = np.clip(U0, -cfg.u_max, cfg.u_max)
     if not cfg.constrained:
         return solve(system, cost, x0, U0, opts), system, X_goal
-    w = cfg.weights
+    # Back off by the tolerance: a plan accepted with a violation <= constraint_tol of the
+    # tightened bounds still meets terminal_speed and the workspace on the model.
+    w, tol = cfg.weights, cfg.constraint_tol
     constraints = granular_task_constraints(
-        system.layout, system.dt, cfg.terminal_speed,
-        w.workspace_min_x if cfg.workspace_constraint else None,
-        w.workspace_max_x if cfg.workspace_constraint else None)
+        system.layout, system.dt,
+        None if cfg.terminal_speed is None else max(cfg.terminal_speed - tol, 0.0),
+        w.workspace_min_x + tol if cfg.workspace_constraint else None,
+        w.workspace_max_x - tol if cfg.workspace_constraint else None)
     al_opts = al_ilqr.ALOptions(
         max_outer_iterations=cfg.al_outer_iterations, constraint_tol=cfg.constraint_tol,
         penalty_init=cfg.al_penalty_init, penalty_scaling=cfg.al_penalty_scaling,

@@ -4,7 +4,8 @@
 Task: drive the box toward x = 0.7 m (terminal position weight) with the workspace ending at
 0.6 m, u_max = 1 m/s^2, 40 steps. Without the hard constraints the plan leaves the workspace
 (0.69 m) and ends at 0.44 m/s; with them every step is inside and the final speed is
-<= 0.02 m/s, up to the planner's constraint tolerance of 1e-3 (m, m/s).
+<= 0.02 m/s on the model (the planner tightens the bounds by its tolerance of 1e-3 m, m/s,
+so a plan accepted at that tolerance meets them; 1e-9 for round-off).
 """
 from __future__ import annotations
 
@@ -72,13 +73,15 @@ def test_constrained_plan_ends_at_rest_inside_the_workspace(plans):
     _, (hard, system, _) = plans
     assert isinstance(hard, ALResult) and hard.termination == "converged"
     b, v = _box(hard, system)
-    assert abs(v[-1]) <= 0.02 + TOL
-    assert b[1:].max() <= 0.6 + TOL and b.min() >= 0.2 - TOL
+    assert abs(v[-1]) <= 0.02 + 1e-9
+    assert b[1:].max() <= 0.6 + 1e-9 and b.min() >= 0.2
     assert np.max(np.abs(hard.U)) <= 1.0  # the |u| bound is exact
     assert np.sum(np.isclose(np.abs(hard.U), 1.0)) >= 1  # and active
     # both constraints are active: positive multipliers, the speed at its bound
     assert np.any(hard.multipliers_terminal[0] > 0) and np.any(hard.multipliers_stage[0] > 0)
     assert abs(v[-1]) == pytest.approx(0.02, abs=TOL) and b.max() == pytest.approx(0.6, abs=TOL)
+    with pytest.raises(ValueError, match="constraint_tol"):
+        PlannerConfig(constraint_tol=0.0)
     assert hard.violation <= TOL and set(hard.violations) == {"workspace", "terminal_speed"}
     np.testing.assert_allclose(system.rollout(hard.X[0], hard.U), hard.X, atol=1e-6)
 
@@ -92,5 +95,5 @@ def test_mpc_replan_keeps_the_constraints_with_warm_multipliers(model, plans, ta
     assert isinstance(re, ALResult) and re.horizon == 40 - s
     assert re.penalty_history[0] == hard.penalty  # warm penalty
     b, v = _box(re, system)
-    assert abs(v[-1]) <= 0.02 + TOL and b.max() <= 0.6 + TOL
+    assert abs(v[-1]) <= 0.02 + 1e-9 and b.max() <= 0.6 + 1e-9
     assert np.max(np.abs(re.U)) <= 1.0
