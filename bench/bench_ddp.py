@@ -1,46 +1,62 @@
-"""Benchmark of the gran_ddp optimiser core on the stacked granular state.
+"""Benchmark of the planner: the baseline implementation and the fast one side by side.
 
-Measures, on the CPU by default:
+One run measures, on the same machine and in the same process (CPU; no GPU is assumed):
 
-1. a full plan over a 90-step horizon from zero controls (iLQR to convergence or the cap);
-2. one MPC re-plan one step later (shrinking horizon), warm-started with the shifted plan
-   and its shifted Jacobians (``jacobians0``), ``--mpc-iterations`` iterations without the
-   certifying backward pass (``exact_final_gains=False``): a real-time iteration;
-3. one feedback tick of :class:`gran_ddp.execution.PlanExecutor` (mean over many calls).
+1. a full iLQR plan, 90 steps, ``--max-iterations`` (10) line searches, from zero controls:
+   ``baseline`` = the reference model path (``GranularSystem(fast=False)``: predict_reduced,
+   per-step line-search rollouts, a Jacobian evaluation every iteration) against ``new`` =
+   the fused model path (gran_model.gnn_fast: one call per rollout, vectorised trial costs)
+   with lazy re-linearisation (``--relinearise-every``, Broyden updates in between);
+2. one MPC step: ``baseline`` = a warm-started 1-iteration re-plan with shifted Jacobians
+   (``solve(..., jacobians0=...)``, the former MPC re-plan) against ``new`` = one real-time
+   iteration (gran_ddp.rti) tick; the mean over ``--mpc-steps`` consecutive steps;
+3. the same new plan while a CPU-bound co-process that this script starts itself runs
+   (``--coprocess N`` busy processes), and the slowdown against the run without it;
+4. with ``--closed-loop`` (and gran_sim importable): a closed-loop episode, the simulator
+   in this process driven by ClosedLoopController in MPC mode (one RTI tick per step),
+   against the simulator's own episode with the same commands (target ratio <= 2).
 
-Targets: plan <= 5 s, MPC re-plan <= 0.5 s, feedback tick < 1 ms.
-The learned model is a stand-in of realistic size (GNN-like, 8 modes, C = 5, n = 108) unless
-``--model DIR`` names a gran_model model directory (loaded with
-``gran_model.model_io.load_model``, imported only then).
+Targets (issue 10): plan <= 1 s, MPC step <= 50 ms, slowdown under load <= 3x, closed-loop
+episode <= 2x the simulator's. ``--json`` writes every number; ``--markdown`` appends table
+rows for the README (bench/bench_table.py splices them).
 
 Usage::
 
-    PYTHONPATH=src/gran_common:src/gran_model:src/gran_ddp python bench/bench_ddp.py \
-        [--model DIR] [--standin gnn|mlp] [--threads 2] [--json out.json]
+    PYTHONPATH=src/gran_common:src/gran_model:src/gran_ddp:src/gran_sim python \\
+        bench/bench_ddp.py --model models/reference [--closed-loop] [--json out.json]
 """
 
 from __future__ import annotations
 
 import os
 
-# Single-threaded BLAS unless the caller says otherwise (must precede the numpy import): the
-# 109 x 109 products of the backward pass ran 17x faster (0.28 s vs 4.9 s for 4 passes) on
-# one thread than on two busy ones.
+# Thread policy before numpy is imported (gran_common.threads; --threads overrides torch).
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+    os.environ.setdefault(_var, os.environ.get("GRAN_THREADS", "1"))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from gran_common.threads import apply_thread_policy  # noqa: E402
 from gran_ddp.costs import CostWeights, build_cost  # noqa: E402
 from gran_ddp.execution import PlanExecutor  # noqa: E402
 from gran_ddp.granular_system import GranularSystem  # noqa: E402
 from gran_ddp.ilqr import ILQROptions, shift_jacobians, shift_plan, solve  # noqa: E402
+from gran_ddp.rti import RealTimeIteration  # noqa: E402
 from gran_ddp.standin_models import GNNStandIn, MLPStandIn  # noqa: E402
+
+# Stand-in dynamics: small learned-looking accelerations, settling, and the pseudo-force of
+# the box acceleration on the sand (the untrained network alone drifts metres per second).
+PLAUSIBLE = {"accel_scale": 0.5, "damping": 3.0, "inertia": 0.3}
+BUSY = "import time\nt = time.time()\nwhile time.time() - t < {s}:\n    sum(range(1000))\n"
 
 
 def _model(args: argparse.Namespace):
@@ -56,121 +72,246 @@ def _model(args: argparse.Namespace):
                       **PLAUSIBLE).to(args.device)
 
 
-# Stand-in dynamics: small learned-looking accelerations, settling, and the pseudo-force of
-# the box acceleration on the sand (the untrained network alone drifts metres per second).
-PLAUSIBLE = {"accel_scale": 0.5, "damping": 3.0, "inertia": 0.3}
+def _problem(system: GranularSystem, N: int, u_max: float):
+    L = system.layout
+    rng = np.random.default_rng(0)
+    z = np.repeat(0.02 * rng.standard_normal((1, L.num_modes, 2)), L.num_frames, axis=0)
+    box = np.tile([0.5, 0.0], (L.num_frames, 1))
+    x0 = L.stack(z, box)  # at rest
+    t = np.arange(N) * system.dt
+    U_probe = (8.0 * np.sin(2 * np.pi * 2.0 * t) * np.exp(-t))[:, None]  # [m/s^2]
+    X_goal = system.rollout(x0, U_probe)[-1]  # a reachable target shape
+    weights = CostWeights(particle_terminal=1e4, control=1e-4, control_change=1e-4,
+                          box_velocity_terminal=1.0, workspace_weight=1e3)
+    cost, w_change = build_cost(L, weights, X_goal, system.dt, x0=x0)
+    return x0, cost, w_change, weights, X_goal
+
+
+def _options(args, w_change: float, **kw) -> ILQROptions:
+    kw.setdefault("max_iterations", args.max_iterations)
+    return ILQROptions(u_lower=-args.u_max, u_upper=args.u_max, control_change_weight=w_change,
+                       rel_cost_tol=1e-6, line_search_batch=args.line_search_batch, **kw)
+
+
+def _plan(system, cost, x0, N, opts) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    res = solve(system, cost, x0, np.zeros((N, 1)), opts)
+    return time.perf_counter() - t0, res
+
+
+def _mpc_baseline(system, cost, plan, x0, args, w_change, steps: int, rng) -> list[float]:
+    """Former MPC re-plan: warm start + shifted Jacobians + 1 iteration, each step."""
+    times, res = [], plan
+    x = plan.X[1]
+    for s in range(1, steps + 1):
+        N = plan.horizon - s
+        xm = x + 1e-4 * rng.standard_normal(x.shape)
+        opts = ILQROptions(max_iterations=1, u_lower=-args.u_max, u_upper=args.u_max,
+                           control_change_weight=w_change, u_prev=res.U[0], rel_cost_tol=1e-6,
+                           exact_final_gains=False, line_search_batch=args.line_search_batch)
+        t0 = time.perf_counter()
+        A1, B1 = shift_jacobians(res.A, res.B, 1)
+        res = solve(system, cost, xm, shift_plan(res.U, 1)[:N], opts,
+                    jacobians0=(A1[:N], B1[:N]))
+        times.append(time.perf_counter() - t0)
+        x = res.X[1]
+    return times
+
+
+def _mpc_rti(system, cost, w_change, plan, args, steps: int, rng) -> list[float]:
+    rti = RealTimeIteration(system, lambda x0, N, s: (cost, w_change),
+                            ILQROptions(u_lower=-args.u_max, u_upper=args.u_max))
+    rti.reset(plan, 0)
+    times, x, u_prev = [], plan.X[1], plan.U[0]
+    for s in range(1, steps + 1):
+        xm = x + 1e-4 * rng.standard_normal(x.shape)
+        t0 = time.perf_counter()
+        res = rti.tick(s, xm, u_prev)
+        times.append(time.perf_counter() - t0)
+        x, u_prev = res.X[1], res.U[0]
+    return times
+
+
+def _coprocess_plan(system, cost, x0, N, opts, count: int, seconds: float) -> float:
+    procs = [subprocess.Popen([sys.executable, "-c", BUSY.format(s=seconds)])
+             for _ in range(count)]
+    try:
+        time.sleep(0.5)  # let them reach full speed
+        dt, _ = _plan(system, cost, x0, N, opts)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    return dt
+
+
+def _closed_loop(model, args) -> dict:
+    """Closed-loop MPC episode in this process against the simulator's own episode."""
+    try:
+        from gran_sim.config import SimConfig
+        from gran_sim.solver import Simulator
+    except ImportError as exc:
+        return {"closed_loop_error": str(exc)}
+    from gran_ddp.controller import ClosedLoopController
+    from gran_ddp.planner import PlannerConfig, plan
+    from gran_ddp.targets import load_target
+    from gran_model.stacked_state import box_coordinate
+
+    target = load_target(args.target)
+    cfg = PlannerConfig(horizon=args.horizon, max_iterations=args.max_iterations,
+                        u_max=args.u_max)
+    sim = Simulator(SimConfig(), arch="cpu")
+    C = model.history
+    dt = model.dt
+
+    def observe(frame):
+        z = model.pca.project(frame.positions)
+        return z, box_coordinate(frame.box_pos, frame.box_vel, dt)
+
+    sim.reset(0)
+    frames = [sim.step(0.0) for _ in range(C + 1)]
+    ctrl = ClosedLoopController(model, cfg, mode="mpc")
+    for j, fr in enumerate(frames):
+        ctrl.add_state(j, *observe(fr))
+    x0 = ctrl.stacked(C)
+    res, _, _ = plan(model, target, cfg, x0=x0)
+    ctrl.install(res, start_step=C, target=target)
+    applied = []
+    t0 = time.perf_counter()
+    for step in range(C, C + res.horizon):
+        cmd = ctrl.command(step)
+        applied.append(float(cmd.u[0]))
+        ctrl.add_state(step + 1, *observe(sim.step(float(cmd.u[0]))))
+    loop_s = time.perf_counter() - t0
+    sim.reset(0)
+    for _ in range(C + 1):
+        sim.step(0.0)
+    t0 = time.perf_counter()
+    for u in applied:
+        sim.step(u)
+    sim_s = time.perf_counter() - t0
+    ticks = [r.seconds for r in ctrl.replans]
+    return {"closed_loop_s": loop_s, "closed_loop_sim_s": sim_s,
+            "closed_loop_ratio": loop_s / sim_s, "closed_loop_steps": len(applied),
+            "closed_loop_tick_ms": 1e3 * statistics.mean(ticks) if ticks else 0.0,
+            "closed_loop_target": args.target}
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", default=None, help="gran_model model directory (optional)")
     p.add_argument("--standin", choices=("gnn", "mlp"), default="gnn")
-    p.add_argument("--latent", type=int, default=64,
-                   help="stand-in GNN latent and MLP width (gran_model GNSConfig default 64)")
-    p.add_argument("--mp-steps", type=int, default=3,
-                   help="stand-in GNN message passing (gran_model GNSConfig default 3)")
+    p.add_argument("--latent", type=int, default=64)
+    p.add_argument("--mp-steps", type=int, default=3)
     p.add_argument("--horizon", type=int, default=90)
-    p.add_argument("--max-iterations", type=int, default=50)
-    p.add_argument("--mpc-iterations", type=int, default=1)
-    p.add_argument("--line-search-batch", type=int, default=4,
-                   help="step sizes rolled out together in one batched rollout")
-    p.add_argument("--jacobian-method", choices=("auto", "vmap", "loop"), default="loop")
-    p.add_argument("--u-max", type=float, default=20.0, help="[m/s^2] control bound")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (1 is fastest for these small ops on a busy 2-core CPU)")
+    p.add_argument("--max-iterations", type=int, default=10)
+    p.add_argument("--relinearise-every", type=int, default=3,
+                   help="new plan: Jacobians every r-th accepted step (Broyden in between)")
+    p.add_argument("--mpc-steps", type=int, default=10, help="consecutive MPC steps timed")
+    p.add_argument("--line-search-batch", type=int, default=4)
+    p.add_argument("--u-max", type=float, default=8.0, help="[m/s^2] control bound")
+    p.add_argument("--coprocess", type=int, default=2,
+                   help="CPU-bound co-processes for the loaded plan (0: skip)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="closed-loop MPC episode on gran_sim in this process")
+    p.add_argument("--target", default="example1", help="target of the closed-loop episode")
+    p.add_argument("--threads", type=int, default=None, help="torch/BLAS threads")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", default=None, help="write the numbers to this file")
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    policy = apply_thread_policy(args.threads)
 
     model = _model(args)
-    sys = GranularSystem(model, device=args.device, jacobian_method=args.jacobian_method)
-    L = sys.layout
+    base = GranularSystem(model, device=args.device, jacobian_method="loop", fast=False)
+    fast = GranularSystem(model, device=args.device)
+    if fast.fast is None:
+        print("the model has no fast path: 'new' = baseline system", file=sys.stderr)
     N = args.horizon
-    rng = np.random.default_rng(0)
-    z = np.repeat(0.02 * rng.standard_normal((1, L.num_modes, 2)), L.num_frames, axis=0)
-    box = np.tile([0.5, 0.0], (L.num_frames, 1))
-    x0 = L.stack(z, box)  # at rest
-    t = np.arange(N) * sys.dt
-    U_probe = (8.0 * np.sin(2 * np.pi * 2.0 * t) * np.exp(-t))[:, None]  # [m/s^2]
-    X_goal = sys.rollout(x0, U_probe)[-1]  # a reachable target shape
-    weights = CostWeights(particle_terminal=1e4, control=1e-4, control_change=1e-4,
-                          box_velocity_terminal=1.0, workspace_weight=1e3)
-    cost, w_change = build_cost(L, weights, X_goal, sys.dt, x0=x0)
-    base = ILQROptions(max_iterations=args.max_iterations, u_lower=-args.u_max,
-                       u_upper=args.u_max, control_change_weight=w_change, rel_cost_tol=1e-6,
-                       line_search_batch=args.line_search_batch)
+    x0, cost, w_change, _, _ = _problem(base, N, args.u_max)
+    out: dict = {"device": args.device, "threads": policy.threads, "n": base.state_dim,
+                 "horizon": N, "max_iterations": args.max_iterations,
+                 "relinearise_every": args.relinearise_every,
+                 "model": args.model or f"standin-{args.standin}",
+                 "load_average": os.getloadavg()[0], "gpu": torch.cuda.is_available()}
+    # warm-up (TorchScript profiling runs, allocator)
+    for s in (base, fast):
+        s.jacobians(np.repeat(x0[None], 4, 0), np.zeros((4, 1)))
+        solve(s, cost, x0, np.zeros((N, 1)), _options(args, w_change, max_iterations=2))
 
-    out: dict = {"device": args.device, "threads": args.threads, "n": L.n, "horizon": N,
-                 "model": args.model or f"standin-{args.standin}"}
-    # warm-up (torch first-call overheads)
-    sys.jacobians(np.repeat(x0[None], 4, 0), np.zeros((4, 1)))
+    opts_new = _options(args, w_change, relinearise_every=args.relinearise_every)
+    variants = {"baseline": (base, _options(args, w_change)),
+                "fast_exact": (fast, _options(args, w_change)),
+                "new": (fast, opts_new)}
+    plans = {}
+    for name, (system, opts) in variants.items():
+        dt, res = _plan(system, cost, x0, N, opts)
+        plans[name] = res
+        out[f"plan_s_{name}"] = dt
+        out[f"plan_cost_{name}"] = float(res.cost)
+        out[f"plan_jacobian_evaluations_{name}"] = res.jacobian_evaluations
+        out[f"plan_timings_{name}"] = {k: round(v, 4) for k, v in res.timings.items()}
+    out["plan_cost_initial"] = float(plans["baseline"].cost_history[0])
+    out["plan_speedup"] = out["plan_s_baseline"] / out["plan_s_new"]
 
-    t0 = time.perf_counter()
-    plan = solve(sys, cost, x0, np.zeros((N, 1)), base)
-    out["plan_s"] = time.perf_counter() - t0
-    out["plan_iterations"] = plan.iterations
-    out["plan_termination"] = plan.termination
-    out["plan_cost"] = [float(plan.cost_history[0]), float(plan.cost)]
-    out["plan_timings"] = {k: round(v, 4) for k, v in plan.timings.items()}
-    out["plan_alphas"] = plan.alpha_history.tolist()
-    out["plan_regularisers"] = plan.regulariser_history.tolist()
+    rng = np.random.default_rng(1)
+    steps = min(args.mpc_steps, N - 2)
+    tb = _mpc_baseline(base, cost, plans["baseline"], x0, args, w_change, steps, rng)
+    tn = _mpc_rti(fast, cost, w_change, plans["new"], args, steps, rng)
+    out["mpc_step_s_baseline"] = statistics.mean(tb)
+    out["mpc_step_s_new"] = statistics.mean(tn)
+    out["mpc_step_max_s_new"] = max(tn)
+    out["mpc_speedup"] = out["mpc_step_s_baseline"] / out["mpc_step_s_new"]
 
-    # MPC: one step later, measured state slightly off the nominal, shrinking horizon.
-    x1 = plan.X[1] + 1e-4 * rng.standard_normal(L.n)
-    U_warm = shift_plan(plan.U, 1)[: N - 1]
-    mpc_opts = ILQROptions(max_iterations=args.mpc_iterations, u_lower=-args.u_max,
-                           u_upper=args.u_max, control_change_weight=w_change,
-                           u_prev=plan.U[0], rel_cost_tol=1e-6, exact_final_gains=False,
-                           line_search_batch=args.line_search_batch)
+    ex = PlanExecutor("feedback", u_lower=-args.u_max, u_upper=args.u_max, layout=base.layout,
+                      dt=base.dt)
+    ex.set_plan(plans["new"], start_step=base.layout.history)
+    Xm = plans["new"].X + 1e-4 * rng.standard_normal(plans["new"].X.shape)
     t0 = time.perf_counter()
-    A1, B1 = shift_jacobians(plan.A, plan.B, 1)
-    replan = solve(sys, cost, x1, U_warm, mpc_opts, jacobians0=(A1[: N - 1], B1[: N - 1]))
-    out["mpc_replan_s"] = time.perf_counter() - t0
-    out["mpc_iterations"] = replan.iterations
-    out["mpc_termination"] = replan.termination
-    out["mpc_cost"] = [float(replan.cost_history[0]), float(replan.cost)]
-    out["mpc_timings"] = {k: round(v, 4) for k, v in replan.timings.items()}
+    for r in range(2000):
+        ex.command(base.layout.history + r % N, Xm[r % N])
+    out["feedback_tick_ms"] = 1e3 * (time.perf_counter() - t0) / 2000
 
-    ex = PlanExecutor("feedback", u_lower=-args.u_max, u_upper=args.u_max, layout=L, dt=sys.dt)
-    ex.set_plan(plan, start_step=L.history)
-    reps = 2000
-    Xm = plan.X + 1e-4 * rng.standard_normal(plan.X.shape)
-    t0 = time.perf_counter()
-    for r in range(reps):
-        i = r % N
-        ex.command(L.history + i, Xm[i])
-    out["feedback_tick_ms"] = 1e3 * (time.perf_counter() - t0) / reps
+    if args.coprocess > 0:
+        idle, _ = _plan(fast, cost, x0, N, opts_new)
+        loaded = _coprocess_plan(fast, cost, x0, N, opts_new, args.coprocess,
+                                 seconds=max(30.0, 10 * idle))
+        out.update({"coprocess": args.coprocess, "plan_s_new_without_coprocess": idle,
+                    "plan_s_new_with_coprocess": loaded, "coprocess_slowdown": loaded / idle})
+    if args.closed_loop:
+        out.update(_closed_loop(model, args))
+    out["load_average_end"] = os.getloadavg()[0]
 
-    # Per-call costs of the pieces (for the reader of the numbers).
-    t0 = time.perf_counter()
-    sys.jacobians(plan.X[:-1], plan.U)
-    out["jacobians_horizon_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(20):
-        sys.f(x0, np.zeros(1))
-    out["model_step_ms"] = 1e3 * (time.perf_counter() - t0) / 20
-    Xb = np.repeat(x0[None], args.line_search_batch, 0)
-    Ub = np.zeros((args.line_search_batch, 1))
-    t0 = time.perf_counter()
-    for _ in range(20):
-        sys.f_batch(Xb, Ub)
-    out["model_step_batch_ms"] = 1e3 * (time.perf_counter() - t0) / 20
-
-    targets = {"plan_s": 5.0, "mpc_replan_s": 0.5, "feedback_tick_ms": 1.0}
-    for key, limit in targets.items():
-        status = "ok" if out[key] <= limit else "OVER"
-        print(f"{key:18s} {out[key]:9.4f}  (target <= {limit}) {status}")
-    print(f"plan: {plan.iterations} iterations, termination {plan.termination}, "
-          f"cost {plan.cost_history[0]:.4g} -> {plan.cost:.4g}, timings {out['plan_timings']}")
-    print(f"plan alphas {out['plan_alphas']}")
-    print(f"plan regularisers {out['plan_regularisers']}")
-    print(f"mpc:  {replan.iterations} iterations, termination {replan.termination}, "
-          f"cost {replan.cost_history[0]:.4g} -> {replan.cost:.4g}, "
-          f"timings {out['mpc_timings']}")
-    print(f"jacobians over the horizon {out['jacobians_horizon_s']:.3f} s, "
-          f"one model step {out['model_step_ms']:.2f} ms "
-          f"({out['model_step_batch_ms']:.2f} ms for {args.line_search_batch} states)")
+    print(f"planner benchmark, model {out['model']}, n = {out['n']}, N = {N}, "
+          f"threads {policy.threads}, load average {out['load_average']:.2f} -> "
+          f"{out['load_average_end']:.2f}, GPU: "
+          f"{'available' if out['gpu'] else 'none available (CPU only)'}")
+    print(f"{'':34s} {'baseline':>10s} {'new':>10s} {'ratio':>7s}  target")
+    print(f"{'plan, 10 iterations [s]':34s} {out['plan_s_baseline']:10.3f} "
+          f"{out['plan_s_new']:10.3f} {out['plan_speedup']:7.1f}x  <= 1 s "
+          f"({'met' if out['plan_s_new'] <= 1.0 else 'NOT met'})")
+    print(f"{'  final cost':34s} {out['plan_cost_baseline']:10.4g} "
+          f"{out['plan_cost_new']:10.4g}  (from {out['plan_cost_initial']:.4g})")
+    print(f"{'  Jacobian evaluations':34s} {out['plan_jacobian_evaluations_baseline']:10d} "
+          f"{out['plan_jacobian_evaluations_new']:10d}")
+    print(f"{'  fast path, exact iLQR [s]':34s} {'':10s} {out['plan_s_fast_exact']:10.3f} "
+          f"(cost {out['plan_cost_fast_exact']:.4g})")
+    print(f"{'MPC step (mean of ' + str(steps) + ') [ms]':34s} "
+          f"{1e3 * out['mpc_step_s_baseline']:10.1f} {1e3 * out['mpc_step_s_new']:10.1f} "
+          f"{out['mpc_speedup']:7.1f}x  <= 50 ms "
+          f"({'met' if out['mpc_step_s_new'] <= 0.05 else 'NOT met'})")
+    print(f"{'feedback tick [ms]':34s} {'':10s} {out['feedback_tick_ms']:10.3f}")
+    if "coprocess_slowdown" in out:
+        print(f"{'plan with ' + str(args.coprocess) + ' busy co-processes [s]':34s} "
+              f"{out['plan_s_new_without_coprocess']:10.3f} "
+              f"{out['plan_s_new_with_coprocess']:10.3f} {out['coprocess_slowdown']:7.2f}x  "
+              f"<= 3x ({'met' if out['coprocess_slowdown'] <= 3 else 'NOT met'})")
+    if "closed_loop_ratio" in out:
+        print(f"{'closed-loop MPC episode vs sim [s]':34s} {out['closed_loop_sim_s']:10.3f} "
+              f"{out['closed_loop_s']:10.3f} {out['closed_loop_ratio']:7.2f}x  <= 2x "
+              f"({'met' if out['closed_loop_ratio'] <= 2 else 'NOT met'}; mean tick "
+              f"{out['closed_loop_tick_ms']:.1f} ms)")
+    for name in variants:
+        print(f"timings {name}: {out[f'plan_timings_{name}']}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)

@@ -66,7 +66,8 @@ def build_default_model(latent: int, mp_steps: int, box_particles: int):  # noqa
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default=None, help="trained model directory (default: untrained)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch/BLAS threads (default $GRAN_THREADS, else 1)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--horizon", type=int, default=90)
     p.add_argument("--batch", type=int, default=64, help="training batch size")
@@ -77,8 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="write the results as JSON")
     p.add_argument("--rollout-batch", type=int, default=64,
                    help="episodes rolled out together for the throughput figure")
+    p.add_argument("--big-batch", type=int, default=1024,
+                   help="episodes rolled out together by the fast path (throughput)")
     a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
+    from gran_common.threads import apply_thread_policy
+
+    apply_thread_policy(a.threads)
     model, red, w = build_default_model(a.latent, a.mp_steps, a.box_particles)
     if a.model:
         from gran_model.model_io import load_model
@@ -118,6 +123,32 @@ def main(argv: list[str] | None = None) -> int:
     res["rollout_batched_per_episode_s"] = _median_time(batched, a.repeat) / B
     Xs = model.transition.rollout(X0, U)[:-1]
     res["jacobians_float32_s"] = _median_time(lambda: model.jacobians(Xs, U), a.repeat)
+    # ---- the fast path (gran_model.gnn_fast) beside the reference, same inputs
+    fast = model.fast_path()
+    eager = model.fast_path(script=False)
+    x1, u1 = X0.reshape(1, -1), U[:1, 0]
+    reps = 200
+
+    def per_call(fn: Callable[[], object]) -> float:
+        return _median_time(lambda: [fn() for _ in range(reps)], a.repeat) / reps
+
+    with torch.no_grad():
+        res["step_ms_reference"] = 1e3 * per_call(lambda: model.transition.step(x1, U[:1]))
+        res["step_ms_fast_eager"] = 1e3 * per_call(lambda: eager.kernel.step(x1, u1))
+        res["step_ms_fast"] = 1e3 * per_call(lambda: fast.scripted.step(x1, u1))
+    res["jacobians_s_fast"] = _median_time(lambda: fast.jacobians(Xs, U), a.repeat)
+    res["jacobians_s_fast_vmap"] = _median_time(lambda: fast.jacobians(Xs, U, "vmap"),
+                                                a.repeat)
+    res["rollout_s_fast"] = _median_time(lambda: fast.rollout(X0[None], U[:, 0][None]),
+                                         a.repeat)
+    res["rollout_batched_per_episode_s_fast"] = _median_time(
+        lambda: fast.rollout(XB, UB[..., 0].contiguous()), a.repeat) / B
+    BB = a.big_batch
+    XBB = X0.reshape(1, -1).expand(BB, -1).contiguous()
+    UBB = U.reshape(1, H).expand(BB, -1).contiguous()
+    res["rollout_big_batch"] = BB
+    res["rollout_big_batch_per_episode_s_fast"] = _median_time(
+        lambda: fast.rollout(XBB, UBB), 1) / BB
     m64 = model.double()
     res["jacobians_float64_s"] = _median_time(lambda: m64.jacobians(Xs.double(), U.double()),
                                               a.repeat)
@@ -151,9 +182,39 @@ def main(argv: list[str] | None = None) -> int:
             res["rollout_speedup_vs_sim"] = res["sim_episode_s"] / res["rollout_reduced_s"]
             res["batched_speedup_vs_sim_batched"] = (res["sim_batched_per_episode_s"]
                                                      / res["rollout_batched_per_episode_s"])
+            res["rollout_speedup_vs_sim_fast"] = res["sim_episode_s"] / res["rollout_s_fast"]
+            res["batched_speedup_vs_sim_fast"] = (
+                res["sim_batched_per_episode_s"] / res["rollout_batched_per_episode_s_fast"])
+            res["big_batch_speedup_vs_sim_fast"] = (
+                res["sim_batched_per_episode_s"]
+                / res["rollout_big_batch_per_episode_s_fast"])
+    import os
+
+    res["load_average"] = os.getloadavg()[0]
+    res["gpu"] = torch.cuda.is_available()
     for k, v in res.items():
         if k != "config":
             print(f"{k:28s} {v:.4g}" if isinstance(v, float) else f"{k:28s} {v}")
+    print(f"\nreference vs fast path (same run, load average {res['load_average']:.2f}; GPU: "
+          f"{'available' if res['gpu'] else 'none available, CPU only'})")
+    rows = [("one step, batch 1 [ms]", res["step_ms_reference"], res["step_ms_fast"], 0.2),
+            ("Jacobians over the horizon [s]", res["jacobians_float32_s"],
+             res["jacobians_s_fast"], 0.05),
+            ("rollout, batch 1 [s]", res["rollout_stacked_s"], res["rollout_s_fast"], None),
+            (f"rollout per episode, batch {B} [s]", res["rollout_batched_per_episode_s"],
+             res["rollout_batched_per_episode_s_fast"], None),
+            (f"rollout per episode, batch {BB} [s]", float("nan"),
+             res["rollout_big_batch_per_episode_s_fast"], None)]
+    for name, ref, new, target in rows:
+        verdict = "" if target is None else f"target <= {target}: " + (
+            "met" if new <= target else "NOT met")
+        print(f"  {name:38s} {ref:10.4g} {new:10.4g} {ref / new:7.1f}x  {verdict}")
+    if "sim_episode_s" in res:
+        print(f"  simulator episode {res['sim_episode_s']:.3g} s, batched "
+              f"{res['sim_batched_per_episode_s']:.3g} s per episode; fast rollout speed-up "
+              f"{res['rollout_speedup_vs_sim_fast']:.0f}x (batch 1), "
+              f"{res['batched_speedup_vs_sim_fast']:.0f}x (batch {B}), "
+              f"{res['big_batch_speedup_vs_sim_fast']:.0f}x (batch {BB}); target >= 1000x")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=1)

@@ -1,0 +1,126 @@
+"""README benchmark table from the JSON files of bench_model.py and bench_ddp.py.
+
+Writes a markdown table (baseline vs new, ratio, target, met or not) and, with ``--readme``,
+replaces the text between the markers ``<!-- bench-table:start -->`` and
+``<!-- bench-table:end -->`` of that file (``make bench`` does both, scripts/bench.sh).
+
+Usage::
+
+    python bench/bench_table.py --model-json M.json --ddp-json D.json [--out table.md]
+        [--readme README.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+START, END = "<!-- bench-table:start -->", "<!-- bench-table:end -->"
+
+
+def _fmt(v: float | None, unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.3g}{unit}"
+
+
+def _row(what: str, old: float | None, new: float | None, target: str, ok: bool | None,
+         unit: str = "", ratio: float | None = None) -> str:
+    if ratio is None and old and new:
+        ratio = old / new
+    status = "-" if ok is None else ("met" if ok else "**not met**")
+    return (f"| {what} | {_fmt(old, unit)} | {_fmt(new, unit)} | "
+            f"{_fmt(ratio, 'x') if ratio else '-'} | {target} | {status} |")
+
+
+def table(model: dict, ddp: dict) -> str:
+    """The markdown table (see module docstring)."""
+    gpu = model.get("gpu") or ddp.get("gpu")
+    lines = [
+        f"Measured by `make bench` on {time.strftime('%d %b %Y %H:%M UTC', time.gmtime())}, "
+        f"2-core CPU, load average {model.get('load_average', float('nan')):.1f} (model) / "
+        f"{ddp.get('load_average', float('nan')):.1f} (planner) at the start; "
+        f"GPU: {'available' if gpu else 'none available, CPU only'}. Baseline = the "
+        "reference implementation in the same run (ratios are side by side).",
+        "",
+        "| what | baseline | new | ratio | target | status |",
+        "|---|---|---|---|---|---|",
+        _row("one GNN step, batch 1 [ms]", model.get("step_ms_reference"),
+             model.get("step_ms_fast"), "<= 0.2 ms",
+             model.get("step_ms_fast", 1e9) <= 0.2),
+        _row("Jacobians over 90 steps [s]", model.get("jacobians_float32_s"),
+             model.get("jacobians_s_fast"), "<= 0.05 s",
+             model.get("jacobians_s_fast", 1e9) <= 0.05),
+        _row("90-frame rollout, batch 1 [s]", model.get("rollout_stacked_s"),
+             model.get("rollout_s_fast"), "-", None),
+        _row(f"rollout per episode, batch {model.get('rollout_big_batch', '?')} (new) / "
+             f"64 (baseline) [s]", model.get("rollout_batched_per_episode_s"),
+             model.get("rollout_big_batch_per_episode_s_fast"), "-", None),
+    ]
+    if "sim_batched_per_episode_s" in model:
+        best = max(model.get("batched_speedup_vs_sim_fast", 0),
+                   model.get("big_batch_speedup_vs_sim_fast", 0))
+        lines.append(
+            f"| batched rollouts vs simulator episodes (per episode, simulator "
+            f"{model['sim_batched_per_episode_s']:.3g} s batched, {model['sim_episode_s']:.3g} "
+            f"s single) | {model.get('batched_speedup_vs_sim_batched', 0):.0f}x | {best:.0f}x "
+            f"| - | >= 1000x | {'met' if best >= 1000 else '**not met**'} |")
+    cost_ok = ddp.get("plan_cost_new", 1e99) <= ddp.get("plan_cost_baseline", 0)
+    lines += [
+        _row(f"plan, 90 steps, {ddp.get('max_iterations')} iterations [s]",
+             ddp.get("plan_s_baseline"), ddp.get("plan_s_new"), "<= 1 s",
+             ddp.get("plan_s_new", 1e9) <= 1.0),
+        f"| plan: final cost (from {ddp.get('plan_cost_initial', 0):.4g}); Jacobian "
+        f"evaluations | {ddp.get('plan_cost_baseline', 0):.4g}; "
+        f"{ddp.get('plan_jacobian_evaluations_baseline')} | {ddp.get('plan_cost_new', 0):.4g}; "
+        f"{ddp.get('plan_jacobian_evaluations_new')} | - | not higher | "
+        f"{'met' if cost_ok else '**higher**'} |",
+        _row("MPC step [ms] (baseline: 1-iteration re-plan; new: RTI tick)",
+             1e3 * ddp.get("mpc_step_s_baseline", float("nan")),
+             1e3 * ddp.get("mpc_step_s_new", float("nan")), "<= 50 ms",
+             ddp.get("mpc_step_s_new", 1e9) <= 0.05),
+    ]
+    if "coprocess_slowdown" in ddp:
+        lines.append(_row(f"plan (new) without / with {ddp['coprocess']} busy co-processes [s]",
+                          ddp["plan_s_new_without_coprocess"], ddp["plan_s_new_with_coprocess"],
+                          "slowdown <= 3x", ddp["coprocess_slowdown"] <= 3.0,
+                          ratio=ddp["coprocess_slowdown"]))
+    if "closed_loop_ratio" in ddp:
+        lines.append(_row("closed-loop MPC episode: simulator alone / with RTI every step [s]",
+                          ddp["closed_loop_sim_s"], ddp["closed_loop_s"], "<= 2x",
+                          ddp["closed_loop_ratio"] <= 2.0, ratio=ddp["closed_loop_ratio"]))
+    return "\n".join(lines) + "\n"
+
+
+def splice(readme: Path, text: str) -> None:
+    """Replace the text between the markers of `readme` (both must be there, in order)."""
+    body = readme.read_text()
+    i, j = body.find(START), body.find(END)
+    if i < 0 or j < i:
+        raise SystemExit(f"{readme}: markers {START} ... {END} not found in order")
+    readme.write_text(body[: i + len(START)] + "\n" + text + body[j:])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model-json", required=True)
+    p.add_argument("--ddp-json", required=True)
+    p.add_argument("--out", default=None, help="also write the table to this file")
+    p.add_argument("--readme", default=None, help="splice the table into this file")
+    a = p.parse_args(argv)
+    text = table(json.loads(Path(a.model_json).read_text()),
+                 json.loads(Path(a.ddp_json).read_text()))
+    sys.stdout.write(text)
+    if a.out:
+        Path(a.out).write_text(text)
+    if a.readme:
+        splice(Path(a.readme), text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
