@@ -25,6 +25,7 @@ setup(
             "play = gran_eval.play:main",
             "evaluate = gran_eval.evaluate_cli:main",
             "closed_loop = gran_eval.closed_loop:main",
+            "suite = gran_eval.suite:main",
         ],
     },
 )
