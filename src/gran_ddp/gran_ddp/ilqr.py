@@ -110,6 +110,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse
 
 __all__ = [
     "BoxQPResult",
@@ -584,7 +585,13 @@ def _backward_pass(
     lower: np.ndarray | None,
     upper: np.ndarray | None,
     k_warm: np.ndarray,
+    structured: bool | None = None,
 ) -> _Backward:
+    """One backward pass (module docstring). ``structured``: split ``A_t = A_c + E_R D_t``
+    into the rows R that vary over the horizon (D_t [N, r, n], e.g. the 2m learned rows) and a
+    constant sparse rest A_c (shift, integrators), so that ``Vxx A_t`` and ``A_t' (Vxx A_t)``
+    cost O(n^2 r) instead of O(n^3); same result to rounding. None: when it pays (r <= n/4
+    and A_c has <= 4 n non-zeros)."""
     N, m = U.shape
     n = Phi_x.shape[0]
     k_ff = np.zeros((N, m))
@@ -594,13 +601,28 @@ def _backward_pass(
     dV1 = 0.0
     dV2 = 0.0
     reg = mu * np.eye(m)
+    split = None
+    if structured is None or structured:
+        rows = np.flatnonzero(np.any(A != A[:1], axis=(0, 2)))
+        Ac = A[0].copy()
+        Ac[rows] = 0.0
+        if structured or (N > 1 and len(rows) <= n // 4 and np.count_nonzero(Ac) <= 4 * n):
+            AcT = scipy.sparse.csr_matrix(Ac.T)
+            split = (rows, AcT, np.ascontiguousarray(A[:, rows, :]))
     for t in range(N - 1, -1, -1):
         At, Bt = A[t], B[t]
-        VxxA = Vxx @ At
         VxxB = Vxx @ Bt
-        Qx = d.l_x[t] + At.T @ Vx
+        if split is None:
+            VxxA = Vxx @ At
+            Qx = d.l_x[t] + At.T @ Vx
+            Qxx = d.l_xx[t] + At.T @ VxxA
+        else:
+            rows, AcT, D = split
+            Dt = D[t]
+            VxxA = (AcT @ Vxx).T + Vxx[:, rows] @ Dt  # Vxx symmetric: Vxx A_c = (A_c' Vxx)'
+            Qx = d.l_x[t] + AcT @ Vx + Dt.T @ Vx[rows]
+            Qxx = d.l_xx[t] + AcT @ VxxA + Dt.T @ VxxA[rows]
         Qu = d.l_u[t] + Bt.T @ Vx
-        Qxx = d.l_xx[t] + At.T @ VxxA
         Quu = d.l_uu[t] + Bt.T @ VxxB
         Qux = d.l_ux[t] + Bt.T @ VxxA
         Quu_reg = Quu + reg
