@@ -83,7 +83,7 @@ def check_manifest(out: Path) -> None:
 
 def process_table() -> list[tuple[int, int, int, str]]:
     """(pid, ppid, pgid, args) of every process."""
-    res = subprocess.run(["ps", "-eo", "pid=,ppid=,pgid=,args="], capture_output=True,
+    res = subprocess.run(["ps", "-ww", "-eo", "pid=,ppid=,pgid=,args="], capture_output=True,
                          text=True)
     rows = []
     for line in res.stdout.splitlines():
@@ -267,3 +267,30 @@ def test_killed_driver_resumes(cluster, local_reference, tmp_path):
     assert summary["skipped"] >= 2 and summary["generated"] + summary["skipped"] == 8
     check_manifest(out)
     assert bag_hashes(out) == local_reference
+
+
+def test_task_map_on_both_engines():
+    """The generic task map (what an on-policy round uses): results in item order, a task's
+    own exception re-raised as itself (not retried), the private Ray instance on loopback."""
+    import math
+
+    from gran_common.engine import LocalEngine, RayEngine, make_engine
+
+    items = [4.0, 9.0, 16.0]
+    assert LocalEngine(2).map(math.sqrt, items) == [2.0, 3.0, 4.0]
+    with pytest.raises(ValueError, match="engine 'dask' is unknown"):
+        make_engine("dask")
+    with pytest.raises(ValueError, match="only used with --engine ray"):
+        make_engine("local", address="127.0.0.1:6379")
+    with RayEngine(num_cpus=1) as engine:
+        assert engine.map(math.sqrt, items) == [2.0, 3.0, 4.0]
+        with pytest.raises(ValueError, match="math domain error"):
+            engine.map(math.sqrt, [-1.0])
+        assert engine._temp_dir is not None  # a private instance, not a joined cluster
+        pids = {pid for pid, _, _, args in process_table() if engine._temp_dir in args}
+        res = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True)
+        mine = [line for line in res.stdout.splitlines()
+                if any(f"pid={pid}," in line for pid in pids)]
+        assert mine, f"no listening socket of the private Ray instance: {pids} {res.stdout}"
+        hosts = {line.split()[3].rsplit(":", 1)[0].strip("[]") for line in mine}
+        assert hosts <= {"127.0.0.1", "::ffff:127.0.0.1", "::1"}, hosts

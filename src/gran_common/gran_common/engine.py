@@ -73,6 +73,11 @@ def _call_indexed(arg: tuple[Callable[[Any], Any], int, Any]) -> tuple[int, Any]
     return index, fn(item)
 
 
+def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
+    """fn(item): the one Ray remote function (fn may be any picklable callable)."""
+    return fn(item)
+
+
 class LocalEngine(TaskEngine):
     """In-process (workers == 1) or a `spawn` process pool of `workers` processes."""
 
@@ -152,9 +157,12 @@ class RayEngine(TaskEngine):
         if max_retries < 0:
             raise ValueError(f"max_retries = {max_retries} must be >= 0")
         local = address is None or is_loopback_address(address)
-        if local:
-            os.environ.update(loopback_ray_env())  # read by ray at import: set it first
+        if local:  # for the processes Ray starts (they import ray afresh) ...
+            os.environ.update(loopback_ray_env())
         self._ray = ray = _import_ray()
+        if local:  # ... and for this one, where ray may have been imported before
+            from ray._private import ray_constants
+            ray_constants.ENABLE_RAY_CLUSTER = False
         self.task_cpus = float(task_cpus)
         self.max_retries = int(max_retries)
         self._temp_dir: str | None = None
@@ -177,25 +185,21 @@ class RayEngine(TaskEngine):
                 where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
                 raise EngineError(f"could not start or join {where}: "
                                   f"{type(err).__name__}: {err}") from err
-        self._remote: dict[Callable, Any] = {}
+        self._apply = ray.remote(num_cpus=self.task_cpus, max_retries=self.max_retries,
+                                 retry_exceptions=False)(_apply)
 
     @property
     def parallelism(self) -> int:
         cpus = self._ray.cluster_resources().get("CPU", 1.0)
         return max(1, int(cpus // self.task_cpus))
 
-    def _remote_of(self, fn: Callable[[Any], Any]) -> Any:
-        if fn not in self._remote:
-            self._remote[fn] = self._ray.remote(
-                num_cpus=self.task_cpus, max_retries=self.max_retries,
-                retry_exceptions=False)(fn)
-        return self._remote[fn]
-
     def map_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]
                       ) -> Iterator[tuple[int, Any]]:
         ray = self._ray
-        remote = self._remote_of(fn)
-        refs = {remote.remote(item): i for i, item in enumerate(items)}
+        # named after fn: Ray shows a running task as process title "ray::<name>"
+        remote = self._apply.options(name=getattr(fn, "__name__", "task"))
+        fn_ref = ray.put(fn)
+        refs = {remote.remote(fn_ref, item): i for i, item in enumerate(items)}
         try:
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1)
