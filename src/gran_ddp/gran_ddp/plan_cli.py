@@ -64,15 +64,19 @@ def main(argv: list[str] | None = None) -> int:
     rec_c = model.pca.reconstruct(z_final)
     rec_b = model.pca.reconstruct(z_goal)
     rmse_bc = float(np.sqrt(np.mean(np.sum((rec_b - rec_c) ** 2, axis=-1))))
+    box_x = L.box_position(result.X)[:, 0]  # exact read-outs (gran_model.stacked_state)
+    final_speed = float(abs(L.box_velocity(result.X[-1], system.dt)[0]))
     info = {"target": target.name, "model_id": model.model_id, "wall_time_s": wall,
-            "rmse_reconstructed_B_vs_C": rmse_bc, "command": "plan " + " ".join(argv or
-                                                                         sys.argv[1:])}
+            "rmse_reconstructed_B_vs_C": rmse_bc, "final_box_speed": final_speed,
+            "box_x_range": [float(box_x.min()), float(box_x.max())],
+            "command": "plan " + " ".join(argv or sys.argv[1:])}
     save_plan(args.out, result, L, model.history, X_goal, info)
     plot_plan(args.out, result, L, system.dt, title=target.name)
     print(json.dumps({"out": args.out, "iterations": result.iterations,
                       "initial_cost": float(result.cost_history[0]),
                       "final_cost": result.cost, "termination": result.termination,
-                      "wall_time_s": round(wall, 3), "rmse_B_vs_C": rmse_bc}))
+                      "wall_time_s": round(wall, 3), "rmse_B_vs_C": rmse_bc,
+                      "final_box_speed": final_speed, "box_x_range": info["box_x_range"]}))
     return 0
 
 
