@@ -171,9 +171,18 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
                 warm.multipliers_terminal) != len(constraints.terminal):
             constraints = None
 
+    # The task cost depends on x0 only through the box blocks of X_goal (zero weight) and
+    # the default box_goal_x: without a box position term it is built once and reused.
+    reusable = w.box_position_terminal == 0 or w.box_goal_x is not None
+    cache: dict[str, tuple] = {}
+
     def factory(x0: np.ndarray, horizon: int, shift: int):  # noqa: ANN202
-        X_goal = goal_state(model, target, x0)
-        cost, w_change = build_cost(system.layout, w, X_goal, system.dt, x0=x0)
+        if reusable and "base" in cache:
+            cost, w_change = cache["base"]
+        else:
+            X_goal = goal_state(model, target, x0)
+            cost, w_change = build_cost(system.layout, w, X_goal, system.dt, x0=x0)
+            cache["base"] = (cost, w_change)
         if constraints is not None:
             stage, terminal = al_ilqr.shift_multipliers(warm, shift, horizon)
             cost = al_ilqr.AugmentedCost(cost, constraints, stage, terminal,

@@ -486,16 +486,19 @@ class FastGNS:
                 int(extra))
         return Xs.cpu().numpy(), Us.cpu().numpy()
 
-    def jacobians(self, X: torch.Tensor, u: torch.Tensor, method: str = "loop"
+    def jacobians(self, X: torch.Tensor, u: torch.Tensor, method: str = "auto"
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """GNN rows of the stacked Jacobian, batched (e.g. over a horizon).
 
         Args:
             X: [B, n] stacked states (m); u: [B] or [B, 1] controls (m/s^2).
             method: "loop" (one batched forward pass, then 2m reverse passes through it,
-                input gradients only; fastest on the CPU: 0.19 s vs 0.40 s for "vmap" over
-                90 steps of the reference model, bench/bench_model.py) or "vmap" (one
-                reverse pass vmapped over the 2m output cotangents, torch.func).
+                input gradients only; fastest on the CPU for a horizon: 0.19 s vs 0.40 s for
+                "vmap" over 90 steps of the reference model, bench/bench_model.py),
+                "replicate" (each state repeated 2m times, one forward and one reverse pass
+                with one-hot cotangents: fewer, larger ops, for a few states such as the RTI
+                refresh), "vmap" (one reverse pass vmapped over the 2m output cotangents,
+                torch.func) or "auto" (replicate for B <= 8 states, else loop).
 
         Returns:
             z_next [B, 2m], dz/dX [B, 2m, n], dz/du [B, 2m] (detached, self.dtype).
@@ -517,8 +520,20 @@ class FastGNS:
                 eye = torch.eye(two_m, dtype=self.dtype, device=self.device)
                 gx, gu = vmap(pullback)(eye[:, None, :].expand(two_m, B, two_m))
             return z.detach(), gx.permute(1, 0, 2).contiguous(), gu.T.contiguous()
+        if method == "auto":
+            method = "replicate" if B <= 8 else "loop"
+        if method == "replicate":
+            with torch.enable_grad():
+                x = X.repeat_interleave(two_m, 0).requires_grad_(True)
+                uu = u.repeat_interleave(two_m, 0).requires_grad_(True)
+                z = k.z_next(x, uu).reshape(B * two_m, two_m)
+                eye = torch.eye(two_m, dtype=self.dtype, device=self.device).repeat(B, 1)
+                gx, gu = torch.autograd.grad(z, (x, uu), eye)
+            return (z.detach()[::two_m], gx.reshape(B, two_m, self.n),
+                    gu.reshape(B, two_m))
         if method != "loop":
-            raise ValueError(f"jacobian method must be 'loop' or 'vmap', got {method!r}")
+            raise ValueError(f"jacobian method must be 'auto', 'loop', 'replicate' or 'vmap', "
+                             f"got {method!r}")
         # the samples are independent: the gradient of the batch sum of output i holds
         # row i of every sample's Jacobian
         with torch.enable_grad():

@@ -63,8 +63,10 @@ def _compare(model: LearnedModel, X: torch.Tensor, U: torch.Tensor, tol: float) 
                  model.history * (2 * model.num_modes + 2) + 2 * model.num_modes)
     assert _rel(gx, A[:, rows]) < tol
     assert _rel(gu, Bu[:, rows, 0]) < tol
-    _, gx_v, gu_v = fast.jacobians(X, U, method="vmap")
-    assert _rel(gx_v, A[:, rows]) < tol and _rel(gu_v, Bu[:, rows, 0]) < tol
+    for method in ("vmap", "replicate", "auto"):
+        z_m, gx_v, gu_v = fast.jacobians(X, U, method=method)
+        assert _rel(gx_v, A[:, rows]) < tol and _rel(gu_v, Bu[:, rows, 0]) < tol, method
+        assert _rel(z_m, z) < tol
     # rollouts: batched, no Python per step, same as the reference's sequential steps
     R = fast.rollout(X[:2], U[:6, 0].reshape(1, 6).repeat(2, 1))
     ref = [X[:2]]
