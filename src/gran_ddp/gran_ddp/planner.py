@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gran_ddp import al_ilqr
-from gran_ddp.constraints import granular_task_constraints
+from gran_ddp.constraints import TaskConstraints, granular_task_constraints
 from gran_ddp.costs import CostWeights, build_cost
 from gran_ddp.granular_system import GranularSystem
 from gran_ddp.ilqr import ILQROptions, ILQRResult, solve
@@ -102,6 +102,19 @@ def goal_state(model: object, target: Target, x0: np.ndarray) -> np.ndarray:
     return L.stack(np.broadcast_to(z, (L.num_frames,) + z.shape), box)
 
 
+def task_constraints(system: GranularSystem, cfg: PlannerConfig) -> TaskConstraints:
+    """The hard constraints of the task (:func:`plan` and the MPC re-plans): |v_N| <=
+    terminal_speed and the box inside the workspace at every step, each bound tightened by
+    ``constraint_tol``, so that a plan accepted with a violation <= constraint_tol still
+    meets terminal_speed and the workspace on the model."""
+    w, tol = cfg.weights, cfg.constraint_tol
+    return granular_task_constraints(
+        system.layout, system.dt,
+        None if cfg.terminal_speed is None else max(cfg.terminal_speed - tol, 0.0),
+        w.workspace_min_x + tol if cfg.workspace_constraint else None,
+        w.workspace_max_x - tol if cfg.workspace_constraint else None)
+
+
 def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | None = None,
          U0: np.ndarray | None = None, max_iterations: int | None = None,
          callback: Callable[[int, float, float, float], bool | None] | None = None,
@@ -129,14 +142,7 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
     U0 = np.clip(U0, -cfg.u_max, cfg.u_max)
     if not cfg.constrained:
         return solve(system, cost, x0, U0, opts), system, X_goal
-    # Back off by the tolerance: a plan accepted with a violation <= constraint_tol of the
-    # tightened bounds still meets terminal_speed and the workspace on the model.
-    w, tol = cfg.weights, cfg.constraint_tol
-    constraints = granular_task_constraints(
-        system.layout, system.dt,
-        None if cfg.terminal_speed is None else max(cfg.terminal_speed - tol, 0.0),
-        w.workspace_min_x + tol if cfg.workspace_constraint else None,
-        w.workspace_max_x - tol if cfg.workspace_constraint else None)
+    constraints = task_constraints(system, cfg)
     al_opts = al_ilqr.ALOptions(
         max_outer_iterations=cfg.al_outer_iterations, constraint_tol=cfg.constraint_tol,
         penalty_init=cfg.al_penalty_init, penalty_scaling=cfg.al_penalty_scaling,
@@ -163,10 +169,7 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
     w = cfg.weights
     constraints = None
     if cfg.constrained and isinstance(warm, al_ilqr.ALResult):
-        constraints = granular_task_constraints(
-            system.layout, system.dt, cfg.terminal_speed,
-            w.workspace_min_x if cfg.workspace_constraint else None,
-            w.workspace_max_x if cfg.workspace_constraint else None)
+        constraints = task_constraints(system, cfg)
         if len(warm.multipliers_stage) != len(constraints.stage) or len(
                 warm.multipliers_terminal) != len(constraints.terminal):
             constraints = None
