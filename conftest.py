@@ -6,9 +6,15 @@ import random
 
 import pytest
 
-# Everything a test starts inherits these: discovery stays on this host, and this run's
+# Everything a test starts inherits these: DDS stays on loopback (the project's Fast DDS
+# profile, see gran_common.dds; LOCALHOST discovery where it is missing), and this run's
 # domain id is not shared with a concurrent run (scripts/run_tests.sh picks one too).
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.pop("GRAN_DDS_MULTIHOST", None)
+try:
+    from gran_common.dds import dds_env
+    os.environ.update(dds_env())
+except ImportError:  # the workspace is not sourced: plain pytest of pure modules
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
 
 

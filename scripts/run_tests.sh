@@ -7,7 +7,8 @@ cd "$ROOT"
 set +u; . ./env.sh; set -u
 # A domain id of this run only (1..101), so that concurrent runs on one host do not mix.
 export ROS_DOMAIN_ID="${GRAN_TEST_DOMAIN_ID:-$(( 1 + ($$ + $(date +%s)) % 101 ))}"
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# DDS stays on loopback: env.sh (and conftest.py, through gran_common.dds) set the project's
+# Fast DDS profile; the tests check that no socket is bound outside 127.0.0.0/8.
 t0=$(date +%s)
 echo "== ruff check (linter)"
 ruff check . && lint=ok || lint=FAILED

@@ -20,8 +20,21 @@ if [ -f "{root}/ros_ws/install/setup.sh" ]; then
   COLCON_CURRENT_PREFIX="{root}/ros_ws/install" . "{root}/ros_ws/install/setup.sh"
 fi
 export RMW_IMPLEMENTATION="${{RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}}"
-# DDS discovery and traffic stay on this host unless GRAN_DISCOVERY_RANGE says otherwise.
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${{GRAN_DISCOVERY_RANGE:-LOCALHOST}}"
+# DDS stays on loopback: the Fast DDS profile binds every socket to 127.0.0.1 (plus shared
+# memory) and discovers peers by unicast on loopback; SYSTEM_DEFAULT keeps rmw_fastrtps from
+# adding sockets on other interfaces (LOCALHOST would) or multicast (SUBNET would).
+# Multi-host runs: GRAN_DDS_MULTIHOST=1 before sourcing (discovery range
+# GRAN_DISCOVERY_RANGE, default SUBNET). See gran_common.dds.
+if [ "${{GRAN_DDS_MULTIHOST:-0}}" = 1 ]; then
+  unset FASTRTPS_DEFAULT_PROFILES_FILE FASTDDS_DEFAULT_PROFILES_FILE
+  export ROS_AUTOMATIC_DISCOVERY_RANGE="${{GRAN_DISCOVERY_RANGE:-SUBNET}}"
+elif [ -f "{root}/config/fastdds_loopback.xml" ]; then
+  export FASTRTPS_DEFAULT_PROFILES_FILE="{root}/config/fastdds_loopback.xml"
+  export FASTDDS_DEFAULT_PROFILES_FILE="$FASTRTPS_DEFAULT_PROFILES_FILE"
+  export ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT
+else
+  export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+fi
 export PYTHONUNBUFFERED=1
 # Small dense algebra (iLQR backward pass): one BLAS thread is much faster than two on a
 # busy 2-core machine.

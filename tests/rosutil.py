@@ -38,9 +38,9 @@ def spin_until(executor, condition: Callable[[], bool], timeout: float,
 
 
 def node_env(**extra: str) -> dict[str, str]:
-    """Environment for child processes: this run's domain, loopback-only discovery."""
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    """Environment for child processes: this run's domain, loopback-only DDS."""
+    from gran_common.dds import dds_env
+    env = dds_env()
     env.setdefault("ROS_DOMAIN_ID", "42")
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra)

@@ -91,8 +91,8 @@ class Proc:
 
 
 def child_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    from gran_common.dds import dds_env
+    env = dds_env()  # loopback-only DDS (unless GRAN_DDS_MULTIHOST=1)
     env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 101))
     env["PYTHONUNBUFFERED"] = "1"
     return env
@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     width = target.box_width or 0.4
     seed = int(target.meta.get("seed", 0))
     env = child_env()
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    os.environ.update({k: v for k, v in env.items()
+                       if k.startswith(("ROS_", "FASTRTPS_", "FASTDDS_"))})
     t_start = time.monotonic()
     procs: dict[str, Proc] = {}
 
