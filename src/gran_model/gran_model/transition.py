@@ -84,8 +84,8 @@ class LearnedModel(nn.Module):
 
     @property
     def state_dim(self) -> int:
-        """n = (C+1)(2m+2)."""
-        return (self.history + 1) * (2 * self.num_modes + 2)
+        """n = (C+1)(2m+2) (gran_model.stacked_state.StackedLayout)."""
+        return StackedLayout(self.num_modes, self.history).n
 
     @property
     def dtype(self) -> torch.dtype:
@@ -231,7 +231,7 @@ class StackedTransition:
         z_next = model.gns(z_hist, box_hist, u[:, 0], model.box_particles)
         b_next = next_box_coordinate(box_hist[:, -1], box_hist[:, -2], u[:, 0], dt)
         new_block = torch.cat([z_next.reshape(X.shape[0], -1), b_next], dim=-1)
-        return torch.cat([X[:, 2 * model.num_modes + 2:], new_block], dim=-1)
+        return torch.cat([X[:, self.layout.block:], new_block], dim=-1)
 
     def step(self, X: Any, u: Any) -> torch.Tensor:
         """X_{k+1} = F(X_k, u_k).
@@ -295,23 +295,24 @@ class StackedTransition:
         """
         X, u = self._check(X, u)
         model = self.model
-        C, m = model.history, model.num_modes
-        blk = 2 * m + 2
-        n = self.state_dim
+        L = self.layout
+        C, blk = L.history, L.block
+        n = L.n
         z_next, dz_dx, dz_du = self._gnn_jacobian(X, u, method)
         B = X.shape[0]
         dt = model.dt
         A = X.new_zeros(B, n, n)
         idx = torch.arange(C * blk, device=X.device)
         A[:, idx, idx + blk] = 1.0  # shift: new block j = old block j+1
-        A[:, C * blk: C * blk + 2 * m] = dz_dx
-        last, prev = C * blk + 2 * m, (C - 1) * blk + 2 * m  # box x of frames k and k-1
+        rows = L.reduced_slice(-1)
+        A[:, rows] = dz_dx
+        last, prev = L.box_x_index(-1), L.box_x_index(-2)  # box x of frames k and k-1
         c_cur, c_prev, c_u = BOX_JACOBIAN
         for d in range(2):
             A[:, last + d, last + d] = c_cur
             A[:, last + d, prev + d] = c_prev
         Bu = X.new_zeros(B, n, 1)
-        Bu[:, C * blk: C * blk + 2 * m] = dz_du
+        Bu[:, rows] = dz_du
         Bu[:, last, 0] = c_u * dt**2
         with torch.no_grad():
             b_next = next_box_coordinate(X[:, last: last + 2], X[:, prev: prev + 2], u[:, 0], dt)
