@@ -15,6 +15,7 @@ import json
 import os
 import shutil
 import struct
+import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -260,14 +261,27 @@ def read_messages(path: str | Path, topic_filter: Iterable[str] | None = None
                   ) -> Iterator[tuple[str, str, int, Any]]:
     """Yield (topic, msgtype, log time ns, message) in log-time order.
 
-    A bag cut off by a kill (no metadata.yaml) is recovered first (see `recover_bag`).
+    A bag cut off by a kill (no metadata.yaml) is recovered first (see `recover_bag`), in a
+    temporary copy: the bag itself is not changed. Raises BagError for an unreadable bag.
     Types the typestore does not know are registered from the bag's own definitions.
     """
     path = Path(path)
     if not path.exists():
         raise BagError(f"bag {path} does not exist")
-    if not is_complete(path):
-        recover_bag(path)
+    if not path.is_dir():
+        raise BagError(f"bag {path} is not a directory (a rosbag2 bag is a directory with "
+                       "metadata.yaml and .mcap files)")
+    if not is_complete(path):  # recovered into a temporary copy: the input stays as it is
+        with tempfile.TemporaryDirectory(prefix="gran_recover_") as tmp:
+            copy = Path(tmp) / path.name
+            shutil.copytree(path, copy)
+            try:
+                recover_bag(copy)
+            except (BagError, OSError, ValueError, struct.error) as err:
+                raise BagError(f"bag {path} is incomplete (no metadata.yaml) and cannot be "
+                               f"recovered: {str(err).replace(str(copy), str(path))}") from err
+            yield from read_messages(copy, topic_filter)
+        return
     wanted = set(topic_filter) if topic_filter is not None else None
     store = typestore()
     try:

@@ -16,6 +16,7 @@ from gran_common.bagio import (
     is_complete,
     read_episode,
     read_messages,
+    recover_bag,
     write_episode,
 )
 
@@ -92,7 +93,8 @@ def test_bag_cut_off_by_sigkill_keeps_every_written_message(tmp_path):
     steps = [m.step for _, _, _, m in msgs]
     assert steps == list(range(len(steps)))
     assert all(m.accel_x == 0.5 * m.step for _, _, _, m in msgs)
-    assert is_complete(bag)
+    assert not is_complete(bag)  # reading recovers a temporary copy: the input is unchanged
+    assert recover_bag(bag) == len(msgs) and is_complete(bag)  # in place, on request
     assert len(list(read_messages(bag))) == len(msgs)  # recovered bag reads normally
 
 

@@ -365,11 +365,12 @@ def evaluate_run(run: RunData, target: Target | None = None, basis: Any = None,
     if terminal_frame is None:
         terminal_frame = first_plan.end_step if first_plan else max(run.clouds)
     T = int(terminal_frame)
-    if T not in run.clouds:
-        last = max(run.clouds)
-        notes.append(f"no cloud of the terminal frame {T}; the last cloud (frame {last}) was "
-                     f"used as D")
-        T = last
+    if T not in run.clouds:  # a cut-off run is not scored on another frame without asking
+        raise EvaluationError(f"the bag has no cloud of the terminal frame {T} (last cloud: "
+                              f"frame {max(run.clouds)}; was the run cut off?); pass "
+                              f"--terminal-frame {max(run.clouds)} to score that frame")
+    if not np.all(np.isfinite(run.clouds[T])):
+        raise EvaluationError(f"the cloud of the terminal frame {T} holds NaN or inf")
     m["terminal_frame"] = T
     shapes: dict[str, np.ndarray] = {"D": run.clouds[T]}
     if target is not None:
@@ -399,6 +400,11 @@ def evaluate_run(run: RunData, target: Target | None = None, basis: Any = None,
     for name, (p, q) in PAIRS.items():
         if p in shapes and q in shapes:
             m[name] = pair_metrics(shapes[p], shapes[q], with_emd)
+            bad = [k for k, v in m[name].items() if isinstance(v, float) and not
+                   math.isfinite(v)]
+            if bad:
+                raise EvaluationError(f"metric {name} ({p} vs {q}) is not finite in {bad}: "
+                                      "the bag holds non-finite states or plans")
     # ----- per-step tracking and prediction errors
     steps, trk, box_err = [], [], []
     for k in sorted(run.states):

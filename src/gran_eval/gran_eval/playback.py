@@ -14,9 +14,11 @@ keeps every gap; gaps are >= 0 as messages are read in log-time order).
 """
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rosbags.rosbag2 import Reader
@@ -62,15 +64,31 @@ def _open(path: str | Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise BagError(f"bag {path} does not exist")
+    if not path.is_dir():
+        raise BagError(f"bag {path} is not a directory (a rosbag2 bag is a directory with "
+                       "metadata.yaml and .mcap files)")
     if not is_complete(path):
         recover_bag(path)
     return path
 
 
+@contextlib.contextmanager
+def _reader(path: str | Path) -> Iterator[Any]:
+    """A rosbags Reader of the bag; any error of a truncated, empty or garbage bag becomes a
+    BagError that names the bag (the CLIs print it on one line)."""
+    try:
+        with Reader(_open(path)) as reader:
+            yield reader
+    except BagError:
+        raise
+    except Exception as err:  # noqa: BLE001 - rosbags/mcap raise many types for bad files
+        raise BagError(f"bag {path} cannot be read ({type(err).__name__}: {err})") from err
+
+
 def bag_topics(path: str | Path) -> dict[str, TopicInfo]:
     """Topics of a bag (recovering a cut-off MCAP bag first)."""
     out: dict[str, TopicInfo] = {}
-    with Reader(_open(path)) as reader:
+    with _reader(path) as reader:
         for c in reader.connections:
             qos = [QosSpec.from_bag_qos(q) for q in (c.ext.offered_qos_profiles or [])]
             if c.topic in out:
@@ -96,7 +114,7 @@ def raw_messages(path: str | Path, wanted: Iterable[str] | None = None
                  ) -> Iterator[tuple[str, str, int, bytes]]:
     """Yield (topic, msgtype, log time ns, serialized CDR bytes) in log-time order."""
     wanted_set = set(wanted) if wanted is not None else None
-    with Reader(_open(path)) as reader:
+    with _reader(path) as reader:
         conns = [c for c in reader.connections if wanted_set is None or c.topic in wanted_set]
         for conn, t_ns, raw in reader.messages(connections=conns):
             yield conn.topic, conn.msgtype, int(t_ns), bytes(raw)
