@@ -45,7 +45,7 @@ from gran_common import topics
 from gran_common.bagio import cloud_positions, read_messages
 from gran_eval import metrics
 from gran_model.pca import PCABasis
-from gran_model.stacked_state import StackedLayout
+from gran_model.stacked_state import StackedLayout, box_coordinate
 
 MODE_NAMES = {0: "open_loop", 1: "feedback", 2: "mpc", 3: "safe", 4: "scripted"}
 PAIRS = {"A_D": ("A", "D"), "B_C": ("B", "C"), "A_B": ("A", "B"), "C_D": ("C", "D"),
@@ -418,7 +418,13 @@ def evaluate_run(run: RunData, target: Target | None = None, basis: Any = None,
                                   f"{z_nom.shape[0]}")
         steps.append(k)
         trk.append(_rms_rows(z - z_nom))
-        bx = run.box[k][0] if k in run.box else b[0]
+        # box coordinates p = x + (T/2) vx on both sides (gran_model.stacked_state): the box
+        # entries the feedback compares; the measured one from BoxState when it was recorded
+        if k in run.box:
+            x, vx = run.box[k][0], run.box[k][1]
+            bx = float(box_coordinate([x, 0.0], [vx, 0.0], run.frame_dt)[0])
+        else:
+            bx = b[0]
         box_err.append(bx - b_nom[0])
     series: dict[str, np.ndarray] = {"track_steps": np.array(steps, dtype=int),
                                      "track_err": np.array(trk), "box_err": np.array(box_err)}

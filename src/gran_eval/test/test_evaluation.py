@@ -80,8 +80,10 @@ def _subspace(step, z, box, predicted, t_ns):
         num_particles=N_P, model_id="abc")
 
 
-def make_run_bag(path, delta, track_offset=0.003, pred_offset=0.001, mode=2):
-    """Write the synthetic run; return the expected answers."""
+def make_run_bag(path, delta, track_offset=0.003, pred_offset=0.001, mode=2, box_vel=0.0):
+    """Write the synthetic run; return the expected answers. ``box_vel`` [m/s]: BoxState vx
+    while the plans run, with x such that its box coordinate x + (T/2) vx is the plan's
+    nominal box entry plus BOX_OFFSET."""
     basis, A, rng = _world()
     T = typestore().types
     z_A = basis.project(A)
@@ -123,12 +125,13 @@ def make_run_bag(path, delta, track_offset=0.003, pred_offset=0.001, mode=2):
                 w.write_msg(topics.SUBSPACE_PREDICTION,
                             topics.TOPIC_TYPES[topics.SUBSPACE_PREDICTION], t,
                             _subspace(k, z_n + e + pred_offset, b_n, True, t))
-                bx = b_n[0] + BOX_OFFSET
+                vx = box_vel
+                bx = b_n[0] + BOX_OFFSET - 0.5 * topics.FRAME_DT * vx
             else:
-                bx = 0.5
+                bx, vx = 0.5, 0.0
             w.write_msg(topics.BOX_STATE, topics.TOPIC_TYPES[topics.BOX_STATE], t,
                         T["gran_msgs/msg/BoxState"](header=make_header(t, "world"), step=k,
-                                                    x=bx, y=0.0, vx=0.0, vy=0.0, ax=0.0, ay=0.0,
+                                                    x=bx, y=0.0, vx=vx, vy=0.0, ax=0.0, ay=0.0,
                                                     width=0.5, height=0.3))
             if START <= k < T_END:
                 w.write_msg(topics.BOX_COMMAND, topics.TOPIC_TYPES[topics.BOX_COMMAND], t,
@@ -311,3 +314,14 @@ def test_basis_agrees_with_gran_model_pca():
     np.testing.assert_allclose(ours.project(frames[0]), pca.project(frames[0]), atol=1e-13)
     z = ours.project(frames[1])
     np.testing.assert_allclose(ours.reconstruct(z), pca.reconstruct(z), atol=1e-13)
+
+
+def test_box_tracking_compares_box_coordinates(tmp_path):
+    """A moving box: the measured BoxState (x, vx) and the plan's box entries are compared as
+    box coordinates p = x + (T/2) vx, so the error is the true offset (comparing x with p
+    directly gave BOX_OFFSET - 0.005 m here)."""
+    delta = np.array([[0.01, 0.0], [0.0, -0.02], [0.03, 0.01]])
+    path = tmp_path / "moving"
+    make_run_bag(path, delta, box_vel=0.6)
+    m = evaluate_bag(path, None, None).metrics
+    assert m["tracking"]["box_x_rms"] == pytest.approx(BOX_OFFSET, rel=1e-9)
