@@ -96,7 +96,11 @@ if [[ $force == 1 || "$(cat "$WS/.gran_build_hash" 2>/dev/null)" != "$src_hash" 
     export PATH="$VENV/bin:$PATH"
     cd "$ROOT"
     COLCON="$VENV/bin/colcon"; [[ -x "$COLCON" ]] || COLCON=colcon
-    "$COLCON" --log-base "$WS/log" build --base-paths src \
+    # src/tf2_msgs stands in for the ros-jazzy-tf2-msgs wheel that PyPI lacks; a system
+    # ROS 2 (docker/) brings the real package
+    skip=()
+    [[ $SYSTEM_ROS == 1 && -d /opt/ros/jazzy/share/tf2_msgs ]] && skip=(--packages-skip tf2_msgs)
+    "$COLCON" --log-base "$WS/log" build --base-paths src "${skip[@]}" \
       --build-base "$WS/build" --install-base "$WS/install" --symlink-install \
       --event-handlers console_cohesion- summary+ status- \
       --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF

@@ -68,7 +68,9 @@ def test_sigkill_keeps_a_gap_free_prefix(tmp_path):
     while not is_complete(bag) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert is_complete(bag), "the guardian did not close the killed recorder's bag"
-    assert list(bag.glob("*.mcap.cutoff")), "the cut-off file is kept beside the bag"
+    cutoff = list(bag.glob("*.mcap.cutoff"))
+    assert cutoff, "the cut-off file is kept beside the bag"
+    assert b"zstd" in cutoff[0].read_bytes()[:4096], "chunks are zstd-compressed by default"
     assert recover_bag(bag) == -1  # nothing left to recover
     with Reader(bag) as r:
         kept = sum(c.msgcount for c in r.connections)

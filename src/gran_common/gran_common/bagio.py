@@ -52,16 +52,26 @@ class _FlushingMcapWriter(McapWriter):
 
 
 class BagWriter(Writer):
-    """rosbag2 (version 9) writer; storage "mcap" (default, crash-safe) or "sqlite3"."""
+    """rosbag2 (version 9) writer; storage "mcap" (default, crash-safe) or "sqlite3".
+
+    compression "zstd" (MCAP only): each chunk (one per message) is zstd-compressed, which a
+    plain rosbags Reader and `recover_bag` both read; "none" writes uncompressed chunks."""
 
     STORAGE_PLUGINS = {StoragePlugin.MCAP: _FlushingMcapWriter,
                        StoragePlugin.SQLITE3: Sqlite3Writer}
 
-    def __init__(self, path: str | Path, storage: str = "mcap") -> None:
+    def __init__(self, path: str | Path, storage: str = "mcap",
+                 compression: str = "none") -> None:
         plugins = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
         if storage not in plugins:
             raise BagError(f"storage {storage!r} is not supported; use one of {sorted(plugins)}")
+        if compression not in ("none", "zstd"):
+            raise BagError(f"compression {compression!r} is not supported; use 'zstd' or "
+                           "'none'")
         super().__init__(Path(path), version=9, storage_plugin=plugins[storage])
+        if compression == "zstd" and storage == "mcap":
+            from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+            self.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._conns: dict[str, Any] = {}
 
     def topic(self, name: str, msgtype: str, qos: Sequence[Any] = ()) -> Any:
@@ -414,9 +424,12 @@ def _scan_mcap(buf: bytes) -> tuple[dict, dict, list]:
             _s, _e, usize, _crc = struct.unpack("<QQQI", r.read(28))
             comp = string(r)
             (clen,) = struct.unpack("<Q", r.read(8))
-            if comp:
-                raise BagError(f"compressed chunk ({comp!r}) cannot be recovered")
             data = r.read(clen)
+            if comp == "zstd":  # the recorder's default chunk compression
+                from rosbags.rosbag2.storage_mcap import zstd
+                data = zstd.decompress(data)
+            elif comp:
+                raise BagError(f"compressed chunk ({comp!r}) cannot be recovered")
             for op2, body2 in records(data, 0, len(data)):
                 handle(op2, body2)
 

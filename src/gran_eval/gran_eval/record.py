@@ -50,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", required=True, help="bag directory to create (must not exist)")
     p.add_argument("--storage", choices=STORAGES, default="mcap",
                    help="storage plugin (default mcap; only mcap bags survive a SIGKILL)")
+    p.add_argument("--compression", choices=("zstd", "none"), default="zstd",
+                   help="MCAP chunk compression (default zstd; a plain rosbags Reader reads "
+                        "both; 'none' to turn it off)")
+    p.add_argument("--no-compression", dest="compression", action="store_const",
+                   const="none", help="same as --compression none")
     p.add_argument("--all-discovered", action="store_true",
                    help="also record every topic that appears in the ROS graph")
     p.add_argument("--include-hidden", action="store_true",
@@ -100,7 +105,7 @@ class RecorderNode:
         self.node = rclpy.create_node("gran_recorder", context=context)
         self.log = self.node.get_logger()
         self.rec = BagRecorder(args.out, storage=args.storage, time_source=args.time_source,
-                               max_messages=args.max_messages)
+                               max_messages=args.max_messages, compression=args.compression)
         self.subs: dict[str, Any] = {}
         self._warned: set[str] = set()
         for topic, msgtype in args.typed.items():

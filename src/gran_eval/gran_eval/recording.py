@@ -46,7 +46,7 @@ from rosbags.interfaces import (
 )
 
 from gran_common import topics
-from gran_common.bagio import BagWriter
+from gran_common.bagio import BagError, BagWriter
 from gran_common.typestore import typestore
 
 TIME_SOURCES = ("header", "receive")
@@ -317,7 +317,7 @@ class BagRecorder:
     """
 
     def __init__(self, path: str | Path, storage: str = "mcap", time_source: str = "header",
-                 max_messages: int | None = None) -> None:
+                 max_messages: int | None = None, compression: str = "zstd") -> None:
         if storage not in STORAGES:
             raise RecordingError(f"storage {storage!r} is not one of {STORAGES}")
         if time_source not in TIME_SOURCES:
@@ -333,9 +333,13 @@ class BagRecorder:
         self.max_messages = max_messages
         self.topics: dict[str, TopicRecord] = {}
         self.total = 0
-        self._writer = BagWriter(self.path, storage=storage)
+        try:
+            self._writer = BagWriter(self.path, storage=storage,
+                                     compression=compression if storage == "mcap" else "none")
+        except BagError as err:
+            raise RecordingError(str(err)) from err
         self._writer.set_custom_data("gran/recorder", json.dumps(
-            {"time_source": time_source, "storage": storage}))
+            {"time_source": time_source, "storage": storage, "compression": compression}))
         self._writer.open()
         self._connected: set[str] = set()
         self._closed = False
