@@ -30,6 +30,7 @@ from gran_common import topics  # noqa: E402
 from gran_common.conversions import cloud_msg, qos  # noqa: E402
 from gran_common.timing import step_to_ns  # noqa: E402
 from rosutil import RosRun, ros_context, spin_until  # noqa: E402
+from tf2_msgs.msg import TFMessage  # noqa: E402
 from tiny_model import make_tiny_model_dir  # noqa: E402
 
 BAD = [math.nan, math.inf, -math.inf, 1e9, -1e12, 1e308]
@@ -360,6 +361,12 @@ def test_sim_node_fuzz(tmp_path):
 
             node.create_subscription(BoxState, topics.BOX_STATE, on_state,
                                      qos(topics.BOX_STATE, 100))
+            tfs = {}  # /tf world -> box of every frame, at the frame's stamp
+            node.create_subscription(
+                TFMessage, topics.TF,
+                lambda m: tfs.__setitem__(round((m.transforms[0].header.stamp.sec + 1e-9 *
+                                                 m.transforms[0].header.stamp.nanosec) * 60),
+                                          m.transforms[0]), qos(topics.TF, 100))
             pub = node.create_publisher(BoxCommand, topics.BOX_COMMAND,
                                         qos(topics.BOX_COMMAND, 100))
             reset = node.create_client(ResetSim, topics.RESET_SERVICE)
@@ -379,6 +386,12 @@ def test_sim_node_fuzz(tmp_path):
             pub.publish(BoxCommand(step=5, accel_x=2.0))  # the next good command
             assert spin_until(ex, lambda: 6 in states, 20.0), sim.log()[-3000:]
             assert states[6].ax == pytest.approx(2.0) and not bad_out
+            assert spin_until(ex, lambda: 6 in tfs, 5.0)
+            for k in (5, 6):
+                tr = tfs[k]
+                assert (tr.header.frame_id, tr.child_frame_id) == ("world", "box")
+                assert tr.transform.translation.x == pytest.approx(states[k].x)
+                assert tr.transform.rotation.w == 1.0
             assert sim.alive()
             node.destroy_node()
             ex.shutdown()

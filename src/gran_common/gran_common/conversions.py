@@ -44,6 +44,18 @@ def cloud_positions(msg: Any) -> np.ndarray:
                      msg.is_bigendian)
 
 
+def tf_msg(t_ns: int, box_xy: Any, parent: str = "world", child: str = "box") -> Any:
+    """tf2_msgs/TFMessage with the transform parent -> child at t_ns: a pure translation by
+    the box position box_xy [2] (world, m; the box frame has the world's axes, z = 0)."""
+    from geometry_msgs.msg import Transform, TransformStamped, Vector3
+
+    from tf2_msgs.msg import TFMessage
+    tr = TransformStamped(header=header(t_ns, parent), child_frame_id=child,
+                          transform=Transform(translation=Vector3(
+                              x=float(box_xy[0]), y=float(box_xy[1]), z=0.0)))
+    return TFMessage(transforms=[tr])
+
+
 def clock_msg(t_ns: int) -> Any:
     from builtin_interfaces.msg import Time
     from rosgraph_msgs.msg import Clock

@@ -17,6 +17,7 @@ SUBSPACE_STATE = "/gran/subspace_state"
 SUBSPACE_PREDICTION = "/gran/subspace_prediction"
 BOX_COMMAND = "/gran/box_command"
 PLAN = "/gran/plan"
+TF = "/tf"  # world -> box of every frame (tf2_msgs/TFMessage), for viewers
 
 RESET_SERVICE = "/gran/sim/reset"
 PLAN_ACTION = "/gran/plan_to_target"
@@ -32,6 +33,7 @@ TOPIC_TYPES: dict[str, str] = {
     SUBSPACE_PREDICTION: "gran_msgs/msg/SubspaceState",
     BOX_COMMAND: "gran_msgs/msg/BoxCommand",
     PLAN: "gran_msgs/msg/Plan",
+    TF: "tf2_msgs/msg/TFMessage",
 }
 
 #: Topics published once per episode with a transient-local ("latched") depth-1 QoS.

@@ -1,7 +1,8 @@
 """`ros2 run gran_sim sim_node`: the MPM simulator as the "real plant".
 
-Publishes every frame the particle cloud (/gran/cloud), the box state (/gran/box_state) and
-/clock; once per episode /gran/episode_info and /gran/walls (latched). Applies box
+Publishes every frame the particle cloud (/gran/cloud), the box state (/gran/box_state),
+/tf (world -> box, so a viewer shows the cloud in the world frame) and /clock; once per
+episode /gran/episode_info and /gran/walls (latched). Applies box
 acceleration commands (/gran/box_command) in lock-step (default) or plays a given sequence
 (free_run, which publishes each applied command on /gran/box_command with mode SCRIPTED).
 Service /gran/sim/reset restores the initial state. See gran_sim.lockstep for the
@@ -90,9 +91,10 @@ def main(args: list[str] | None = None) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from gran_common import topics
-    from gran_common.conversions import clock_msg, header, qos
+    from gran_common.conversions import clock_msg, header, qos, tf_msg
     from gran_common.guard import RateLimitedLog, guarded
     from gran_common.timing import step_to_ns
+    from tf2_msgs.msg import TFMessage
 
     from .config import ConfigError, SimConfig
     from .conversions import episode_info_msg, frame_messages, walls_msg
@@ -128,6 +130,7 @@ def main(args: list[str] | None = None) -> int:
             self.pub_info = self.create_publisher(EpisodeInfo, topics.EPISODE_INFO,
                                                   qos(topics.EPISODE_INFO))
             self.pub_walls = self.create_publisher(PointCloud2, topics.WALLS, qos(topics.WALLS))
+            self.pub_tf = self.create_publisher(TFMessage, topics.TF, qos(topics.TF, 100))
             self.warn = RateLimitedLog(self.get_logger().warn)
             self.create_subscription(BoxCommand, topics.BOX_COMMAND,
                                      guarded(self.on_command, self.warn, "command callback"),
@@ -183,6 +186,8 @@ def main(args: list[str] | None = None) -> int:
             cloud, state, t = frame_messages(self.frame, self.cfg.solver.frame_dt, self.width,
                                              self.cfg.scene.wall_height)
             self.pub_clock.publish(clock_msg(t))
+            self.pub_tf.publish(tf_msg(t, self.frame.box_pos, topics.FRAME_WORLD,
+                                       topics.FRAME_BOX))  # the cloud's frame in the world
             self.pub_cloud.publish(cloud)
             self.pub_state.publish(state)
 
