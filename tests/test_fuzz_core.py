@@ -179,3 +179,13 @@ def test_rate_limited_log_suppresses_floods_and_counts_them():
     safe = guarded(boom, log, "/gran/x callback")
     now[0] = 5.0
     assert safe(3) is None and "IndexError" in lines[-1] and "/gran/x callback" in lines[-1]
+
+
+def test_hull_of_the_target_outline():
+    from gran_eval.animation import hull
+    rng = np.random.default_rng(17)
+    pts = rng.uniform(0, 1, size=(200, 2))
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+    h = hull(np.vstack([pts, square]))
+    assert np.array_equal(h[0], h[-1]) and len(h) == 5  # the square's corners, closed
+    assert {tuple(p) for p in h[:-1]} == {tuple(p) for p in square}

@@ -531,7 +531,8 @@ def markdown_report(result: EvalResult, title: str = "Closed-loop run") -> str:
                      f"{p['horizon']} from frame {p['start_step']}")
     lines += ["", "## Figures", "", "![shapes](shapes.png)", "", "![cost](cost.png)", "",
               "![box x](box_x.png)", "", "![controls](controls.png)", "",
-              "![errors](errors.png)", ""]
+              "![errors](errors.png)", "",
+              "![episode in the world frame, target outline dashed](episode.gif)", ""]
     if m.get("notes"):
         lines += ["## Notes", ""] + [f"- {n}" for n in m["notes"]] + [""]
     return "\n".join(lines)
@@ -652,6 +653,10 @@ def write_report(result: EvalResult, out: str | Path, title: str = "Closed-loop 
     if figures:
         for p in write_figures(result, out):
             paths[p.stem] = p
+        from gran_eval.animation import write_episode_gif
+        gif = write_episode_gif(result.run, out, result.shapes.get("A"))
+        if gif is not None:
+            paths["episode"] = gif
     return paths
 
 

@@ -225,8 +225,12 @@ def test_report_files_and_comparison(run_bag, tmp_path):
     path, exp = run_bag
     res = evaluate_bag(path, Target(exp["A"], "synthetic"), exp["basis"])
     paths = write_report(res, tmp_path / "rep")
-    for key in ("metrics", "report", "cost", "box_x", "shapes", "controls", "errors"):
+    for key in ("metrics", "report", "cost", "box_x", "shapes", "controls", "errors",
+                "episode"):
         assert paths[key].is_file() and paths[key].stat().st_size > 500, key
+    from PIL import Image
+    with Image.open(paths["episode"]) as gif:  # the episode animation, world frame
+        assert gif.format == "GIF" and gif.n_frames > 1
     back = json.loads(paths["metrics"].read_text())
     assert back["A_D"]["rmse"] == pytest.approx(exp["rmse_AD"], rel=1e-6)
     text = paths["report"].read_text()
