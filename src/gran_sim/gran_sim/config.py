@@ -12,13 +12,15 @@ allowed. `substep_plan(cfg)` derives the substep from the stability limits (elas
 with a velocity margin, and for NGF the fluidity diffusion and reaction limits) and
 rejects a configuration that cannot be stable before anything runs.
 
-Softened stiffness: real sand has E ~ 1e8 Pa (c_p ~ 300 m/s, substeps ~ 1e-5 s). Like the
-MPM references (Klar et al. 2016: 3.5e5 Pa; Haeri's silo: 1.5e5 Pa) we soften the grains to
-E = 2e5 Pa. The static strain at the bottom of the 0.1 m block is then rho g h / M = 0.6 %
-(M = K + 4G/3 = 2.7e5 Pa, the P-wave modulus) and the elastic wave speed c_p = 13 m/s, so
-the CFL substep at the default resolution (dx = 8.9 mm, cfl 0.4, velocity margin 3 m/s) is
-2.2e-4 s: 75 substeps per 1/60 s frame. The NGF fluidity limits (reaction 3.6e-4 s,
-diffusion 2.2e-2 s) do not bind at the defaults.
+Softened stiffness: real sand has E ~ 1e7-1e8 Pa (Haeri: 1.5e7 Pa; c_p ~ 100-300 m/s,
+substeps ~ 1e-5 s). Like the MPM references (Klar et al. 2016: 3.5e5 Pa) we soften the
+grains, to E = 2e6 Pa: the largest value for which the 324-episode default dataset still
+generates in < 30 min on 2 CPU cores (E = 2e5 Pa before: 75 substeps per frame). The P-wave
+modulus is then M = K + 4G/3 = 2.69e6 Pa, the elastic wave speed c_p = 41.0 m/s, the
+column mode of the 0.1 m block c_p / 4H = 103 Hz and the static strain at its bottom
+rho g h / M = 0.058 %; the CFL substep at the default resolution (dx = 8.9 mm, cfl 0.4,
+velocity margin 3 m/s) is 8.1e-5 s: 205 substeps per 1/60 s frame. The NGF fluidity
+limits (reaction 1.4e-4 s, diffusion 9.6e-2 s) do not bind at the defaults.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from typing import Any
 
 MATERIALS = ("ngf", "dp")
 BLOCK_ALIGN = ("center", "left", "right")
+INITIAL_STRESS = ("geostatic", "zero")
 ARCHS = ("cpu", "cuda", "gpu", "vulkan", "metal")
 
 
@@ -72,17 +75,27 @@ def elastic_moduli(E: float, nu: float) -> tuple[float, float, float]:
 class NGFMaterial:
     """Dynamic nonlocal granular fluidity (Kamrin & Henann 2015), plane strain.
 
-    Defaults: Haeri's sand (MPM-NGF `excav.py`: mu_s = 0.70, mu_2 = 0.9616, I_0 = 0.278,
-    A = 0.48, rho_s = 2583) with softened elasticity and a coarse-sand grain size of 1 mm.
-    (The grain size sets the rate dependence mu = mu_s + b I, I = gamma_dot d / sqrt(p /
-    rho_s): with d = 3 mm the column-collapse runout drops by a third, below the published
-    band; the cooperativity length A d = 0.5 mm is well below the 8.9 mm default cell, so
-    the nonlocal term only matters at fine resolution.) t0 is not fixed by any source;
-    2.5e-4 s lets the fluidity follow a change of load within ~ t0/(mu - mu_s) = a few ms,
-    far below the 1/60 s frame.
+    Defaults (which are whose, and why the changed ones were changed):
+    - Haeri et al. 2022's sand (MPM-NGF `excav.py`): mu_s = 0.70, mu_2 = 0.9616,
+      I_0 = 0.278, A = 0.48, rho_s = 2583 kg/m^3, nu = 0.3, grain size d = 0.3 mm and
+      t0 = 1e-4 s. (d = 1 mm and t0 = 2.5e-4 s before: with the stiffer skeleton and the
+      geostatic start Haeri's values give a column-collapse runout closer to the published
+      band, measured in the README's physics table.)
+    - Changed: E = 2e6 Pa (Haeri 1.5e7): softened so the dataset fits the time budget
+      (module docstring). Packing 0.62 / critical 0.60 (Haeri 0.67 / 0.67): with the
+      initial density equal to the critical one any elastic dilation of the resting block
+      disconnects it; 0.62 gives rho0 = 1601.5 kg/m^3, the same bulk density as the DP
+      default. g_min = 1e-6 1/s (floor of the fluidity, keeps its growth possible; 1e-3
+      before let a resting layer creep at G g_min / p ~ 1/s at this stiffness) and
+      g_init = 0 (the spawned block starts in its geostatic rest state).
+    - The friction convention of NGF is mu(I)'s: mu = tau_bar / p (3D invariants), which
+      in plane-strain flow (s_zz = in-plane mean) is tau / p in the plane, so the repose
+      angle of an infinite slope in simple shear is arctan(mu_s) = 35 deg.
+    The cooperativity length A d = 0.14 mm is well below the 8.9 mm default cell, so the
+    nonlocal term only matters at fine resolution.
     """
 
-    E: float = 2.0e5            # Young's modulus of the (softened) skeleton [Pa]
+    E: float = 2.0e6            # Young's modulus of the (softened) skeleton [Pa]
     nu: float = 0.3             # Poisson ratio [-]
     rho_s: float = 2583.0       # grain (solid) density [kg/m^3]
     packing: float = 0.62       # initial solid fraction; bulk density rho0 = packing rho_s
@@ -91,10 +104,10 @@ class NGFMaterial:
     mu_2: float = 0.9616        # limiting friction ratio (43.9 deg) [-]
     I_0: float = 0.278          # inertial number scale [-]
     A: float = 0.48             # nonlocal amplitude [-]
-    d: float = 1.0e-3           # grain diameter [m]
-    t0: float = 2.5e-4          # fluidity relaxation time [s]
-    g_min: float = 1.0e-3       # floor of the fluidity (keeps growth possible) [1/s]
-    g_init: float = 1.0         # fluidity of the spawned block [1/s]
+    d: float = 3.0e-4           # grain diameter [m] (Haeri)
+    t0: float = 1.0e-4          # fluidity relaxation time [s] (Haeri)
+    g_min: float = 1.0e-6       # floor of the fluidity (keeps growth possible) [1/s]
+    g_init: float = 0.0         # fluidity of the spawned block [1/s] (raised to g_min)
 
     def __post_init__(self) -> None:
         _check_range("ngf.E", self.E, 1.0, 1e11, lo_open=True)
@@ -159,17 +172,19 @@ class DPMaterial:
     Return mapping in principal Hencky strain with the out-of-plane stretch tracked
     (F_33 = 1 in total). The yield cone is |dev tau|_F <= 3 alpha p, i.e.
     tau_bar / p <= 3 alpha / sqrt(2). Two matches of alpha to the friction angle phi:
-    - "plane_strain" (default): tau_bar / p <= tan(phi), alpha = sqrt(2) tan(phi) / 3: the
-      same convention as NGF's mu_s = tan(angle of repose) (an infinite slope in simple
-      shear with sigma_xx = sigma_yy, the mu(I) / Bagnold assumption), so DP with phi and
-      NGF with mu_s = tan(phi) have the same static yield surface.
+    - "plane_strain" (default): the Mohr-Coulomb material of friction angle phi in plane
+      strain. The flow rule is deviatoric (no dilatancy), so in plastic plane-strain flow
+      s_zz = 0: p is the in-plane mean and tau_bar = tau = half the in-plane principal
+      stress difference, and Mohr-Coulomb's tau / p <= sin(phi) gives
+      alpha = sqrt(2) sin(phi) / 3. (tan(phi) before: a 44.4 deg Mohr-Coulomb material for
+      nominal 35 deg.)
     - "klar3d": Klar et al.'s triaxial-compression match alpha = sqrt(2/3) 2 sin(phi) /
       (3 - sin(phi)); in plane strain this is much stronger (35 deg behaves like 55 deg).
-    Stiffness is Klar's 3.537e5 Pa softened to 2e5 Pa like the NGF default so both
-    materials run at the same substep.
+    Stiffness is softened to 2e6 Pa like the NGF default so both materials run at the same
+    substep (Klar et al. used 3.537e5 Pa).
     """
 
-    E: float = 2.0e5              # Young's modulus [Pa]
+    E: float = 2.0e6              # Young's modulus [Pa]
     nu: float = 0.3               # Poisson ratio [-]
     rho0: float = 1601.5          # bulk density [kg/m^3] (= 0.62 * 2583, as the NGF default)
     friction_angle_deg: float = 35.0  # internal friction angle phi [deg]
@@ -193,7 +208,7 @@ class DPMaterial:
         """Drucker-Prager cone coefficient alpha of the chosen match (see class doc)."""
         s = math.sin(math.radians(self.friction_angle_deg))
         if self.cone == "plane_strain":
-            return math.sqrt(2.0) * math.tan(math.radians(self.friction_angle_deg)) / 3.0
+            return math.sqrt(2.0) * s / 3.0
         return math.sqrt(2.0 / 3.0) * 2.0 * s / (3.0 - s)
 
     @property
@@ -225,6 +240,7 @@ class SceneConfig:
     box_start: tuple[float, float] = (0.5, 0.0)  # world position of the box origin [m]
     n_floor_points: int = 17       # wall particles along the floor (for the learned model)
     n_wall_points: int = 12        # wall particles along each side wall
+    initial_stress: str = "geostatic"  # spawned block: "geostatic" (at rest) or "zero"
 
     def __post_init__(self) -> None:
         _check_range("scene.box_width", self.box_width, 0.0, 10.0, lo_open=True)
@@ -248,6 +264,9 @@ class SceneConfig:
                                                float(self.box_start[1])))
         _check_int("scene.n_floor_points", self.n_floor_points, 2, 10_000)
         _check_int("scene.n_wall_points", self.n_wall_points, 2, 10_000)
+        if self.initial_stress not in INITIAL_STRESS:
+            raise ConfigError(f"scene.initial_stress = {self.initial_stress!r} is not allowed: "
+                              f"choose one of {INITIAL_STRESS}")
 
     @property
     def particle_spacing(self) -> float:
@@ -280,7 +299,7 @@ class SolverConfig:
     velocity_margin: float = 3.0   # expected max particle speed in the box frame [m/s]
     dt: float | None = None        # forced substep [s] (None: automatic)
     substeps: int | None = None    # forced substeps per frame (None: automatic)
-    max_substeps: int = 2000       # refuse configurations needing more substeps per frame
+    max_substeps: int = 4000       # refuse configurations needing more substeps per frame
     grid_margin: int = 3           # grid cells outside the walls and below the floor
     arch: str = "cpu"              # taichi backend: "cpu" (default) or "cuda"/"gpu"/...
 

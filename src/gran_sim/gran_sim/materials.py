@@ -17,8 +17,13 @@ p = -tr(tau)/3; equivalent shear stress tau_bar = |dev tau| / sqrt(2); mu = tau_
   term are implicit (unconditionally stable, positivity preserving), the Laplacian is the
   grid value of the previous substep (limit dt <= dx^2 t0 / (4 A^2 d^2)). mu in the g
   equation is the returned stress ratio of the previous substep, capped at mu_2 - 1e-3.
-- `dp_project`: Drucker-Prager return map of Klar et al. 2016 (cone tip for tr e >= 0),
-  with the 3D coefficient (3 lam + 2G) / (2G) since e has three components.
+- `mc_plane_project` (DP material, cone "plane_strain", the default): Mohr-Coulomb in the
+  plane, t <= sin(phi) p with in-plane t and p: the plane-strain material of friction
+  angle phi, also in its elastic states (a 3D Drucker-Prager cone matched to plane-strain
+  flow yields early in the oedometric rest state, where s_zz is not the in-plane mean).
+- `dp_project` (cone "klar3d"): Drucker-Prager return map of Klar et al. 2016 (cone tip
+  for tr e >= 0), with the 3D coefficient (3 lam + 2G) / (2G) since e has three
+  components.
 """
 
 
@@ -49,9 +54,9 @@ def ngf_update(e, gamma_dot, g, mu_prev, lap_g, rho, dt: ti.template(), K: ti.te
     """
     ev = e[0] + e[1] + e[2]
     dev = e - ev / 3.0
-    p = -K * ev
-    tau_bar_tr = G * ti.sqrt(2.0 * dev.dot(dev))
-    e_new = ti.Vector([0.0, 0.0, 0.0])
+    p = ti.cast(-K * ev, ti.f32)
+    tau_bar_tr = ti.cast(G * ti.sqrt(2.0 * dev.dot(dev)), ti.f32)
+    e_new = e * 0.0
     tau = ti.Vector([0.0, 0.0, 0.0])
     g_new = gamma_dot / mu_2
     mu_new = 0.0
@@ -71,7 +76,7 @@ def ngf_update(e, gamma_dot, g, mu_prev, lap_g, rho, dt: ti.template(), K: ti.te
             scale = tau_bar / tau_bar_tr
         dev_new = dev * scale
         e_new = dev_new + ev / 3.0
-        tau = 2.0 * G * dev_new - p
+        tau = ti.cast(2.0 * G * dev_new, ti.f32) - p
         mu_new = tau_bar / p
     return e_new, tau, g_new, mu_new, dense
 
@@ -80,7 +85,7 @@ def ngf_update(e, gamma_dot, g, mu_prev, lap_g, rho, dt: ti.template(), K: ti.te
 def dp_project(e, G: ti.template(), lam: ti.template(), alpha: ti.template()):
     """Drucker-Prager projection of principal Hencky strain e (cohesionless cone)."""
     ev = e[0] + e[1] + e[2]
-    e_new = ti.Vector([0.0, 0.0, 0.0])
+    e_new = e * 0.0
     if ev < 0.0:
         dev = e - ev / 3.0
         dn = ti.sqrt(dev.dot(dev))
@@ -88,4 +93,30 @@ def dp_project(e, G: ti.template(), lam: ti.template(), alpha: ti.template()):
         e_new = e
         if dgam > 0.0:
             e_new = e - dgam / ti.max(dn, 1e-20) * dev
+    return e_new
+
+
+@ti.func
+def mc_plane_project(e, G: ti.template(), lam: ti.template(), sin_phi: ti.template()):
+    """Plane-strain Mohr-Coulomb projection of principal Hencky strain e (cohesionless).
+
+    The in-plane Kirchhoff stresses tau_i = lam tr(e) + 2 G e_i (i = 1, 2) give the in-plane
+    mean p = -(tau_1 + tau_2) / 2 and the half difference t = |tau_1 - tau_2| / 2 =
+    G |e_1 - e_2|; yield is t <= sin(phi) p (Mohr-Coulomb in the plane; the out-of-plane
+    stress stays the intermediate one, tau_3 = lam tr(e) at e_3 = 0). The return keeps
+    e_1 + e_2 and e_3 (isochoric in-plane plastic shear, no dilatancy) and shrinks
+    |e_1 - e_2| onto the surface; p <= 0 projects to the stress-free tip e = 0.
+    """
+    ev = e[0] + e[1] + e[2]
+    s12 = e[0] + e[1]
+    p = -(lam * ev + G * s12)
+    e_new = e * 0.0
+    if p > 0.0:
+        e_new = e
+        diff = e[0] - e[1]
+        t = G * ti.abs(diff)
+        t_max = sin_phi * p
+        if t > t_max:
+            half = 0.5 * t_max / G * ti.select(diff >= 0.0, 1.0, -1.0)
+            e_new = ti.Vector([0.5 * s12 + half, 0.5 * s12 - half, e[2]])
     return e_new

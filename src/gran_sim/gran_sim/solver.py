@@ -20,6 +20,16 @@ resolution 6e-8 particle masses, momentum 1e-6 m/s per particle), so the result 
 depend on the order of the atomic additions: same config + seed => bitwise identical
 frames on a given backend, for any number of CPU threads.
 
+Precision: positions, velocities and stresses are float32; the deformation (elastic
+gradient Fe, Fe_33, total J) and the strain update are float64. At E = 2e6 Pa the elastic
+strains are ~1e-4 and a second has ~1.2e4 substeps: float32 rounding of Fe (1e-7 per
+substep) drifted the volume ratio J / J_e of a resting NGF layer by 1.3e-3 in 1.5 s and
+made it creep by 0.1 mm/s; in float64 both vanish (2.6e-9, 5 um/s) at +3 % run time.
+
+Initial state: a spawned block starts in its geostatic (oedometric) rest state
+(`geostatic_strain`, cfg.scene.initial_stress), J = 1 (the spawn lattice gives every
+particle exactly its volume block_area / n).
+
 Walls extend up to the top of the grid (`grid_margin` - 2 >= 1 cells above `wall_height`);
 a particle that reaches it or ends further than one cell outside a wall (it is clamped
 back inside in any case), a NaN, or a particle speed breaking the CFL condition raises
@@ -35,7 +45,7 @@ import numpy as np
 import taichi as ti
 
 from .config import ConfigError, SimConfig, elastic_moduli, substep_plan
-from .materials import dp_project, kirchhoff, ngf_update
+from .materials import dp_project, kirchhoff, mc_plane_project, ngf_update
 from .ti_backend import ensure_taichi
 
 # Fixed-point grid accumulators (integer atomics: order-independent, hence deterministic).
@@ -77,26 +87,31 @@ def block_positions(cfg: SimConfig, seed: int, box_width: float | None = None) -
     """Spawned rectangular block: jittered lattice of exactly n particles, box frame [n, 2].
 
     Rows of nx = round(block_width / s) particles (s = sqrt(area / n)) fill the block from
-    the floor up; a last partial row is spread evenly over the width. Each particle is
-    jittered uniformly by +-jitter/2 of its cell (seeded numpy Generator).
+    the floor up, each particle's cell having exactly the particle volume area / n (so the
+    tracked volume J = 1 is the volume the particles occupy): full rows of height
+    sy = area / (n sx), sx = block_width / nx, and a last, thinner row of the rem = n mod nx
+    remaining particles spread evenly over the width. Each particle is jittered uniformly
+    by +-jitter/2 of its cell (seeded numpy Generator).
     """
     sc = cfg.scene
     width = sc.box_width if box_width is None else box_width
     n = sc.n_particles
     s = sc.particle_spacing
-    nx = max(1, int(round(sc.block_width / s)))
+    vol = sc.particle_volume
+    nx = min(n, max(1, int(round(sc.block_width / s))))
     full, rem = divmod(n, nx)
-    rows = full + (1 if rem else 0)
-    sy = sc.block_height / rows
     pts = np.empty((n, 2))
     cell = np.empty((n, 2))
     k = 0
-    for r in range(rows):
+    y0 = 0.0
+    for r in range(full + (1 if rem else 0)):
         m = nx if r < full else rem
         sx = sc.block_width / m
+        sy = vol / sx
         pts[k:k + m, 0] = (np.arange(m) + 0.5) * sx
-        pts[k:k + m, 1] = (r + 0.5) * sy
+        pts[k:k + m, 1] = y0 + 0.5 * sy
         cell[k:k + m] = (sx, sy)
+        y0 += sy
         k += m
     rng = np.random.default_rng(seed)
     pts += (rng.random((n, 2)) - 0.5) * sc.jitter * cell
@@ -124,6 +139,37 @@ def wall_points(cfg: SimConfig, box_width: float | None = None) -> np.ndarray:
     left = np.stack([np.full_like(ys, -w / 2), ys], axis=1)
     right = np.stack([np.full_like(ys, w / 2), ys], axis=1)
     return np.concatenate([floor, left, right], axis=0)
+
+
+def local_surface(pos: np.ndarray, spacing: float) -> np.ndarray:
+    """Free-surface height above each particle [n] [m] of a resting cloud pos [n, 2].
+
+    Bins x with width 2 * spacing; the surface of a bin is its highest particle plus half a
+    spacing (the top row's share of the volume).
+    """
+    pos = np.asarray(pos, dtype=np.float64)
+    w = 2.0 * spacing
+    idx = np.floor((pos[:, 0] - pos[:, 0].min()) / w).astype(np.int64)
+    top = np.full(idx.max() + 1, -np.inf)
+    np.maximum.at(top, idx, pos[:, 1])
+    return top[idx] + 0.5 * spacing
+
+
+def geostatic_strain(depth: np.ndarray, rho: float, gravity: float, M: float) -> np.ndarray:
+    """Vertical Hencky strain [n] of the uniaxially compressed (oedometric) rest state.
+
+    depth [n] below the free surface [m]; rho bulk density [kg/m^3]; M = K + 4G/3 the
+    P-wave (oedometric) modulus [Pa]. The Cauchy stress is s_yy = -rho g depth and
+    s_xx = s_zz = K0 s_yy with K0 = nu / (1 - nu) (0.43 for nu = 0.3, the same as Jaky's
+    1 - sin(35 deg) = 0.43): the state a layer reaches by settling elastically, so a block
+    spawned with it starts in equilibrium instead of ringing at c_p / 4H. Kirchhoff
+    tau_yy = M e_yy = J_e s_yy with J_e = exp(e_yy), solved by fixed-point iteration.
+    """
+    s_yy = -rho * gravity * np.maximum(np.asarray(depth, dtype=np.float64), 0.0)
+    e = s_yy / M
+    for _ in range(4):
+        e = s_yy * np.exp(e) / M
+    return e
 
 
 @ti.func
@@ -211,6 +257,8 @@ class Simulator:
             self.d_grain, self.t0, self.g_min = ng.d, ng.t0, ng.g_min
         else:
             self.alpha = cfg.dp.alpha
+            self.plane_mc = cfg.dp.cone == "plane_strain"
+            self.sin_phi = math.sin(math.radians(cfg.dp.friction_angle_deg))
             self.vol_corr = cfg.dp.volume_correction
         self._allocate()
         self.set_widths(widths)
@@ -243,9 +291,10 @@ class Simulator:
         self.x = ti.Vector.field(2, f32, shape=(B, n))       # position in box frame [m]
         self.v = ti.Vector.field(2, f32, shape=(B, n))       # velocity in box frame [m/s]
         self.C = ti.Matrix.field(2, 2, f32, shape=(B, n))    # affine velocity [1/s]
-        self.Fe = ti.Matrix.field(2, 2, f32, shape=(B, n))   # in-plane elastic gradient
-        self.fe33 = ti.field(f32, shape=(B, n))              # out-of-plane elastic stretch
-        self.J = ti.field(f32, shape=(B, n))                 # total volume ratio
+        f64 = ti.f64  # deformation in double: strains ~1e-4 over ~1e4 substeps per second
+        self.Fe = ti.Matrix.field(2, 2, f64, shape=(B, n))   # in-plane elastic gradient
+        self.fe33 = ti.field(f64, shape=(B, n))              # out-of-plane elastic stretch
+        self.J = ti.field(f64, shape=(B, n))                 # total volume ratio
         self.tau = ti.Matrix.field(2, 2, f32, shape=(B, n))  # in-plane Kirchhoff [Pa]
         self.aux = ti.field(f32, shape=(B, n))   # NGF: fluidity g [1/s]; DP: log-volume corr.
         self.mu = ti.field(f32, shape=(B, n))    # NGF: stress ratio; DP: unused
@@ -384,11 +433,11 @@ class Simulator:
             xn[1] = ti.min(ti.max(xn[1], fl), self.ceiling_y)
             self.x[b, p] = xn
             # ---- constitutive update (plane strain, principal Hencky strain)
-            dF = ti.Matrix.identity(ti.f32, 2) + self.dt * new_C
+            dF = ti.Matrix.identity(ti.f64, 2) + self.dt * ti.cast(new_C, ti.f64)
             Fe = dF @ self.Fe[b, p]
             J = self.J[b, p] * dF.determinant()
             self.J[b, p] = J
-            U, sig, V = ti.svd(Fe)
+            U, sig, V = ti.svd(Fe, ti.f64)
             e = ti.Vector([ti.log(ti.max(sig[0, 0], 1e-3)), ti.log(ti.max(sig[1, 1], 1e-3)),
                            ti.log(self.fe33[b, p])])
             e_new = e
@@ -415,16 +464,20 @@ class Simulator:
                 e_in = e
                 if ti.static(self.vol_corr):
                     e_in = e + vc / 3.0
-                e_new = dp_project(e_in, self.G, self.lam, self.alpha)
+                if ti.static(self.plane_mc):
+                    e_new = mc_plane_project(e_in, self.G, self.lam, self.sin_phi)
+                else:
+                    e_new = dp_project(e_in, self.G, self.lam, self.alpha)
                 if ti.static(self.vol_corr):
-                    self.aux[b, p] = vc + (e[0] + e[1] + e[2]) - (e_new[0] + e_new[1]
-                                                                  + e_new[2])
-                tau = kirchhoff(e_new, self.K, self.G)
-            S = ti.Matrix([[ti.exp(e_new[0]), 0.0], [0.0, ti.exp(e_new[1])]])
+                    self.aux[b, p] = ti.cast(vc + (e[0] + e[1] + e[2])
+                                             - (e_new[0] + e_new[1] + e_new[2]), ti.f32)
+                tau = ti.cast(kirchhoff(e_new, self.K, self.G), ti.f32)
+            S = ti.Matrix([[ti.exp(e_new[0]), 0.0], [0.0, ti.exp(e_new[1])]], ti.f64)
             self.Fe[b, p] = U @ S @ V.transpose()
             self.fe33[b, p] = ti.exp(e_new[2])
+            Uf = ti.cast(U, ti.f32)
             T = ti.Matrix([[tau[0], 0.0], [0.0, tau[1]]])
-            self.tau[b, p] = U @ T @ U.transpose()
+            self.tau[b, p] = Uf @ T @ Uf.transpose()
 
     @ti.kernel
     def _substep(self):
@@ -457,14 +510,25 @@ class Simulator:
             self.dense[b, p] = 0
 
     # ------------------------------------------------------------------ python API
-    def reset(self, seed: int | Sequence[int] = 0, positions: np.ndarray | None = None) -> Frame:
+    def reset(self, seed: int | Sequence[int] = 0, positions: np.ndarray | None = None,
+              initial_stress: str | None = None) -> Frame:
         """Spawn the block(s) at rest and return frame 0.
 
         seed: int (the same seed for every episode) or [B] ints (one per episode).
         positions: optional initial positions in the box frame [n, 2] or [B, n, 2] [m]
           replacing the spawned block (each particle keeps the volume block_area / n).
+        initial_stress: "geostatic" (the oedometric rest state of `geostatic_strain`, depth
+          below the block top, or below the local surface of `local_surface` for given
+          positions: only for material resting on the floor) or "zero" (stress-free, the
+          block first settles under gravity). None: cfg.scene.initial_stress for a spawned
+          block, "zero" for given positions.
         """
         B, n = self.batch, self.n
+        if initial_stress is None:
+            initial_stress = self.cfg.scene.initial_stress if positions is None else "zero"
+        if initial_stress not in ("geostatic", "zero"):
+            raise ValueError(f"initial_stress = {initial_stress!r} is not allowed: choose "
+                             "'geostatic' or 'zero'")
         if positions is None:
             seeds = [int(seed)] * B if np.isscalar(seed) else [int(s) for s in seed]
             if len(seeds) != B:
@@ -485,6 +549,8 @@ class Simulator:
                 raise ValueError("initial positions must lie inside the box")
         self.x.from_numpy(pos.astype(np.float32))
         self._init_state(float(self.cfg.ngf.g_init) if self.is_ngf else 0.0)
+        if initial_stress == "geostatic":
+            self._set_geostatic(pos, from_block=positions is None)
         self.frame_index = 0
         self.time = 0.0
         start = np.asarray(self.cfg.scene.box_start, dtype=np.float64)
@@ -492,6 +558,33 @@ class Simulator:
         self.box_vel = np.zeros((B, 2))
         self.box_acc = np.zeros((B, 2))
         return self._frame()
+
+    def _set_geostatic(self, pos: np.ndarray, from_block: bool) -> None:
+        """Write the oedometric rest state (elastic strain, stress, J, NGF stress ratio)."""
+        sc = self.cfg.scene
+        B, n = self.batch, self.n
+        if from_block:
+            depth = sc.block_height - pos[..., 1]
+        else:
+            depth = np.stack([local_surface(pos[b], sc.particle_spacing) - pos[b, :, 1]
+                              for b in range(B)])
+        M = self.K + 4.0 * self.G / 3.0
+        e = geostatic_strain(depth, self.rho0, self.gravity, M)
+        Fe = np.zeros((B, n, 2, 2))
+        Fe[..., 0, 0] = 1.0
+        Fe[..., 1, 1] = np.exp(e)
+        tau = np.zeros((B, n, 2, 2))
+        tau[..., 0, 0] = self.lam * e
+        tau[..., 1, 1] = M * e
+        self.Fe.from_numpy(Fe)
+        self.tau.from_numpy(tau.astype(np.float32))
+        if self.is_ngf:
+            # stress ratio tau_bar / p of the oedometric state (the g equation's mu)
+            p = -(2.0 * self.lam + M) * e / 3.0
+            dev = np.stack([self.lam * e, M * e, self.lam * e]) + p
+            tau_bar = np.sqrt(0.5 * (dev ** 2).sum(axis=0))
+            ratio = np.where(p > 0.0, tau_bar / np.maximum(p, 1e-30), 0.0)
+            self.mu.from_numpy(ratio.astype(np.float32))
 
     def step(self, accel_x: float | Sequence[float] | np.ndarray = 0.0) -> Frame:
         """Advance every episode by one frame with box x acceleration accel_x [m/s^2].

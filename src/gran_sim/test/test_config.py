@@ -48,7 +48,7 @@ def test_substep_from_elastic_cfl():
     assert plan.dt * plan.substeps == pytest.approx(cfg.solver.frame_dt)
     # the smallest integer count: one substep fewer would break the binding limit
     assert cfg.solver.frame_dt / (plan.substeps - 1) > min(plan.limits.values())
-    assert 1e-4 < plan.dt < 5e-4
+    assert 5e-5 < plan.dt < 2e-4  # E = 2e6 Pa: c_p = 41 m/s, 205 substeps per frame
 
 
 def test_ngf_limits_present():
@@ -103,9 +103,9 @@ def test_bad_values_raise(kwargs, match):
 def test_dp_cone_match():
     plane = DPMaterial()
     klar = DPMaterial(cone="klar3d")
-    # plane strain: tau_bar / p limit 3 alpha / sqrt(2) = tan(phi)
-    assert 3 * plane.alpha / math.sqrt(2) == pytest.approx(math.tan(math.radians(35.0)))
+    # plane strain (Mohr-Coulomb in the plane): tau_bar / p limit 3 alpha / sqrt(2) = sin(phi)
     s = math.sin(math.radians(35.0))
+    assert 3 * plane.alpha / math.sqrt(2) == pytest.approx(s)
     assert klar.alpha == pytest.approx(math.sqrt(2 / 3) * 2 * s / (3 - s))
 
 
