@@ -6,12 +6,22 @@
 # The ROS packages (rclpy, messages, rosidl generators, ros2cli) come from the ros:jazzy
 # image and rosdep; the Python dependencies that ROS does not provide (torch, taichi,
 # rosbags, ...) come from requirements/lock.txt without its ros-* wheels. No Docker engine
-# exists on the project's CI machines, so this file is kept correct by reading (README).
+# exists on the project's CI machines, so this file is kept correct by reading (README) and
+# by tests/test_setup_paths.py, which runs setup.sh's system-ROS detection and requirement
+# filter on a fake /opt/ros/jazzy.
+#
+# Python: ros:jazzy is Ubuntu 24.04 with Python 3.12, while requirements/lock.txt was made on
+# 3.11 (the PyPI ROS wheels are cp311 only). The system-ROS path uses the image's Python and
+# installs only the non-ROS pins (scripts/noros_requirements.py, numpy from the distribution);
+# each of those pins has a cp312 manylinux wheel (checked with `pip install --dry-run
+# --python-version 3.12 --only-binary :all:` for scipy, torch, taichi, ray; the rest are pure
+# Python).
 FROM ros:jazzy
 
+# DDS stays on loopback through env.sh (config/fastdds_loopback.xml); GRAN_DDS_MULTIHOST=1
+# at `docker run -e` time turns that off for a multi-host set-up.
 ENV DEBIAN_FRONTEND=noninteractive \
-    PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+    PIP_DISABLE_PIP_VERSION_CHECK=1
 
 RUN apt-get update && apt-get install -y --no-install-recommends \
         python3-venv python3-pip python3-dev strace \
@@ -40,6 +50,9 @@ COPY src src
 COPY tests tests
 COPY bench bench
 COPY docs docs
+COPY config config
+# the reference model: the default command (make demo) plans with models/reference
+COPY models models
 
 # scripts/setup.sh sees /opt/ros/jazzy: it makes .venv with --system-site-packages, installs
 # the non-ROS pins, uses the real `ros2`, and builds the workspace with colcon into ros_ws/.

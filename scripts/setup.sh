@@ -23,8 +23,19 @@ force="${GRAN_SETUP_FORCE:-0}"
 # On a machine with a real ROS 2 Jazzy install (e.g. the ros:jazzy Docker image) use it:
 # the venv is then created with --system-site-packages so that rclpy & co. come from
 # /opt/ros/jazzy and only the non-ROS Python dependencies are installed from PyPI.
+# GRAN_ROS_DIR and GRAN_SETUP_DETECT_ONLY=1 (print the decision and the requirement list,
+# change nothing) let tests/test_setup_paths.py check this path on a fake ROS install.
+ROS_DIR="${GRAN_ROS_DIR:-/opt/ros/jazzy}"
 SYSTEM_ROS=0
-if [[ -f /opt/ros/jazzy/setup.bash && "${GRAN_USE_WHEELS:-0}" != 1 ]]; then SYSTEM_ROS=1; fi
+if [[ -f "$ROS_DIR/setup.bash" && "${GRAN_USE_WHEELS:-0}" != 1 ]]; then SYSTEM_ROS=1; fi
+if [[ "${GRAN_SETUP_DETECT_ONLY:-0}" == 1 ]]; then
+  echo "SYSTEM_ROS=$SYSTEM_ROS"
+  if [[ $SYSTEM_ROS == 1 ]]; then
+    "${GRAN_PYTHON:-python3}" "$ROOT/scripts/noros_requirements.py" \
+      "${GRAN_REQUIREMENTS_DIR:-$ROOT/requirements}"
+  fi
+  exit 0
+fi
 
 # ---- 1. virtual environment ---------------------------------------------------------
 if [[ ! -x "$VENV/bin/python" ]]; then
@@ -90,7 +101,7 @@ if [[ $force == 1 || "$(cat "$WS/.gran_build_hash" 2>/dev/null)" != "$src_hash" 
   log "colcon build into ros_ws/"
   (
     set +u
-    if [[ $SYSTEM_ROS == 1 ]]; then source /opt/ros/jazzy/setup.bash; fi
+    if [[ $SYSTEM_ROS == 1 ]]; then source "$ROS_DIR/setup.bash"; fi
     export AMENT_PREFIX_PATH="$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
     export CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
     export PATH="$VENV/bin:$PATH"
@@ -99,7 +110,7 @@ if [[ $force == 1 || "$(cat "$WS/.gran_build_hash" 2>/dev/null)" != "$src_hash" 
     # src/tf2_msgs stands in for the ros-jazzy-tf2-msgs wheel that PyPI lacks; a system
     # ROS 2 (docker/) brings the real package
     skip=()
-    [[ $SYSTEM_ROS == 1 && -d /opt/ros/jazzy/share/tf2_msgs ]] && skip=(--packages-skip tf2_msgs)
+    [[ $SYSTEM_ROS == 1 && -d "$ROS_DIR/share/tf2_msgs" ]] && skip=(--packages-skip tf2_msgs)
     "$COLCON" --log-base "$WS/log" build --base-paths src "${skip[@]}" \
       --build-base "$WS/build" --install-base "$WS/install" --symlink-install \
       --event-handlers console_cohesion- summary+ status- \
