@@ -399,3 +399,27 @@ def test_sim_node_fuzz(tmp_path):
         assert "Traceback" not in log and "rejected command" in log, log[-3000:]
     finally:
         sim.stop()
+
+
+def test_bad_parameters_and_files_give_one_line_errors(tmp_path):
+    """Out-of-range or mistyped parameters, a missing model and an empty accel_file directory
+    end the node with exit code 2 and one line naming the parameter (no traceback)."""
+    import subprocess
+
+    from rosutil import node_env
+    model = make_tiny_model_dir(tmp_path / "model")
+    (tmp_path / "empty").mkdir()
+    cases = [("gran_ddp", "ddp_node", [f"model_dir:={model}", "horizon:=0"], "horizon"),
+             ("gran_ddp", "ddp_node", [f"model_dir:={model}", "u_max:=abc"], "u_max"),
+             ("gran_model", "model_node", [f"model_dir:={model}", "max_command:=-1.0"],
+              "max_command"),
+             ("gran_model", "model_node", [f"model_dir:={tmp_path / 'none'}"], "none"),
+             ("gran_sim", "sim_node", ["mode:=free_run", f"accel_file:={tmp_path / 'empty'}"],
+              "accel_file")]
+    for pkg, exe, params, word in cases:
+        args = ["ros2", "run", pkg, exe, "--ros-args"]
+        for p in params:
+            args += ["-p", p]
+        res = subprocess.run(args, capture_output=True, text=True, env=node_env(), timeout=120)
+        assert res.returncode == 2, (exe, params, res.returncode, res.stderr[-2000:])
+        assert "Traceback" not in res.stderr and word in res.stderr, (exe, res.stderr[-2000:])

@@ -23,9 +23,11 @@ class ParamSpec:
 def declare(node: Any, specs: list[ParamSpec]) -> dict[str, Any]:
     """Declare every spec on `node` with a ParameterDescriptor; return {name: value}.
 
-    Raises ValueError naming the parameter if a value is outside its range or choices.
+    Raises ValueError naming the parameter if a value is outside its range or choices, or of
+    another type (rclpy's own exceptions become that ValueError: no traceback).
     """
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    from rclpy.exceptions import ParameterException, ParameterUninitializedException
     values = {}
     for s in specs:
         desc = ParameterDescriptor(description=s.description, read_only=s.read_only)
@@ -38,7 +40,13 @@ def declare(node: Any, specs: list[ParamSpec]) -> dict[str, Any]:
             elif isinstance(s.default, float):
                 desc.floating_point_range = [FloatingPointRange(from_value=float(s.lo),
                                                                 to_value=float(s.hi), step=0.0)]
-        value = node.declare_parameter(s.name, s.default, desc).value
+        try:
+            value = node.declare_parameter(s.name, s.default, desc).value
+        except (ParameterException, ParameterUninitializedException) as err:
+            # out of the descriptor's range, or a value of another type: one clear line
+            rng = f" in [{s.lo}, {s.hi}]" if s.lo is not None else ""
+            raise ValueError(f"parameter {s.name}: {err}; expected a "
+                             f"{type(s.default).__name__}{rng}") from None
         if s.choices and value not in s.choices:
             raise ValueError(f"parameter {s.name} = {value!r} is not allowed: choose one of "
                              f"{list(s.choices)}")
