@@ -19,6 +19,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -102,11 +103,57 @@ def save_model(model: LearnedModel, directory: str | Path,
         "box_particles": model.box_particles.detach().cpu().double().numpy().tolist(),
         "weights_file": WEIGHTS_FILE,
         "weights_sha256": weights_sha,
+        "sim_version": _dataset_sim_version(meta.get("dataset")),
     })
     _atomic_write_text(directory / METADATA_FILE, json.dumps(meta, indent=1))
     model.model_id = model_id
     model.metadata = meta
     return model_id
+
+
+def _dataset_sim_version(info: Any) -> str | None:
+    """Simulator version of the training data: info["sim_version"], else the "sim_version"
+    of DIR/manifest.json for info["directory"], else None (e.g. synthetic data)."""
+    if not isinstance(info, dict):
+        return None
+    if info.get("sim_version"):
+        return str(info["sim_version"])
+    if info.get("directory"):
+        try:
+            manifest = json.loads((Path(info["directory"]) / "manifest.json").read_text())
+        except (OSError, ValueError):
+            return None
+        version = manifest.get("sim_version") if isinstance(manifest, dict) else None
+        return str(version) if version else None
+    return None
+
+
+def check_sim_version(meta: dict[str, Any], strict: bool = False) -> str | None:
+    """Compare the model's training-data simulator version with the installed gran_sim.
+
+    Returns a message when they differ or the model predates versioning (no "sim_version"
+    key), else None; warns (UserWarning) with it, or raises ModelLoadError when strict.
+    Models trained on unversioned data (sim_version null, e.g. synthetic) and machines
+    without gran_sim are not checked.
+    """
+    try:
+        from gran_sim.version import simulator_version
+    except ImportError:
+        return None
+    current = simulator_version()
+    if "sim_version" not in meta:
+        msg = (f"model {meta.get('model_id')} records no simulator version (trained before "
+               f"versioning); this simulator is {current}: retrain on a regenerated dataset")
+    elif meta["sim_version"] is None or meta["sim_version"] == current:
+        return None
+    else:
+        msg = (f"model {meta.get('model_id')} was trained on data of simulator "
+               f"{meta['sim_version']}, this simulator is {current}: its predictions refer "
+               "to another simulator")
+    if strict:
+        raise ModelLoadError(msg)
+    warnings.warn(msg, UserWarning, stacklevel=3)
+    return msg
 
 
 def read_metadata(directory: str | Path) -> dict[str, Any]:
@@ -136,19 +183,22 @@ def read_metadata(directory: str | Path) -> dict[str, Any]:
 
 
 def load_model(directory: str | Path, device: str | torch.device = "cpu",
-               verify_checksum: bool = True) -> LearnedModel:
+               verify_checksum: bool = True, strict_sim_version: bool = False) -> LearnedModel:
     """Load a model directory written by save_model.
 
     Args:
         directory: model directory.
         device: torch device for the model ("cpu" default; "cuda" only when selected).
         verify_checksum: compare model.pt with the SHA-256 in the metadata.
+        strict_sim_version: refuse (ModelLoadError) instead of warn when the model was
+            trained on data of another simulator version (see check_sim_version).
 
     Returns:
         The LearnedModel (eval mode, float32) on `device`.
     """
     directory = Path(directory)
     meta = read_metadata(directory)
+    check_sim_version(meta, strict_sim_version)
     wpath = directory / str(meta.get("weights_file", WEIGHTS_FILE))
     if not wpath.is_file():
         raise ModelLoadError(f"model directory {directory}: {wpath.name} is missing")

@@ -31,6 +31,7 @@ from gran_common.engine import LocalEngine, TaskEngine
 
 from .config import SimConfig
 from .design import EpisodeSpec
+from .version import simulator_version
 
 MANIFEST_VERSION = 1
 
@@ -120,7 +121,8 @@ def write_manifest(out: Path, design: str, cfg: SimConfig, specs: Sequence[Episo
                 "num_particles": cfg.scene.n_particles, "num_frames": cfg.num_frames,
                 "settle_frames": cfg.settle_frames, "frame_dt": cfg.solver.frame_dt,
                 "material": cfg.material, "config": cfg.to_dict(),
-                "config_hash": config_hash(cfg), "command": command,
+                "config_hash": config_hash(cfg), "sim_version": simulator_version(),
+                "command": command,
                 "topics": {"cloud": "/gran/cloud", "box_state": "/gran/box_state",
                            "box_command": "/gran/box_command",
                            "episode_info": "/gran/episode_info", "walls": "/gran/walls"},
@@ -142,6 +144,9 @@ def check_compatible(out: Path, cfg: SimConfig, design: str) -> None:
         raise ValueError(f"{out} holds a dataset of design {old.get('design')!r} with config "
                          f"hash {old.get('config_hash')}; this run is design {design!r} with "
                          f"hash {config_hash(cfg)}. Use another --out or the same settings.")
+    if old.get("sim_version") != simulator_version():
+        raise ValueError(f"{out} holds a dataset of simulator {old.get('sim_version')!r}; this "
+                         f"simulator is {simulator_version()!r}. Use another --out.")
 
 
 def generate(out: str | Path, specs: Sequence[EpisodeSpec], cfg: SimConfig, design: str,

@@ -1,0 +1,45 @@
+"""Simulator version: a hash of the code that decides simulation results (no Taichi import).
+
+`simulator_version()` = "gran_sim-" + the first 12 hex digits of the SHA-256 over the
+abstract syntax trees of `SIM_MODULES` (solver, constitutive models, configuration and its
+defaults) with docstrings removed, so editing a comment or a docstring keeps the version
+while any change of code or of a default value changes it. Datasets record it in their
+manifest ("sim_version"), models in their metadata; `gran_model.model_io.load_model` warns
+(or, strict, refuses) when a model was trained on data of another simulator version.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+from functools import lru_cache
+from pathlib import Path
+
+SIM_MODULES = ("solver.py", "materials.py", "config.py")
+
+
+def _strip_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if (body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def source_digest(paths: list[Path]) -> str:
+    """SHA-256 hex digest over the docstring-free ASTs of the given Python files."""
+    h = hashlib.sha256()
+    for path in paths:
+        tree = _strip_docstrings(ast.parse(path.read_text(encoding="utf-8")))
+        h.update(path.name.encode())
+        h.update(ast.dump(tree, include_attributes=False).encode())
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=1)
+def simulator_version() -> str:
+    """Version string of the simulator code in this installation, e.g. 'gran_sim-1a2b3c4d5e6f'."""
+    here = Path(__file__).resolve().parent
+    return "gran_sim-" + source_digest([here / m for m in SIM_MODULES])[:12]
