@@ -1,10 +1,15 @@
 """Data-parallel training: a 2-process torchrun (DDP, gloo, 127.0.0.1) of a tiny model gives
 the loss curve of the 1-process run within TOL, and only rank 0 writes the model directory
-(every file the other rank opens for writing is recorded by an audit hook)."""
+(every file the other rank opens for writing is recorded by an audit hook).
+
+torchrun's rendezvous store listens on every interface whatever --master-addr says, so the
+torchrun runs in a network namespace of its own whose only interface is loopback
+(`unshare --net`, root): nothing it opens can be reached from outside this host."""
 from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 
@@ -64,14 +69,30 @@ def losses(model_dir) -> list[tuple[float, float]]:
     return [(float(r["train_loss"]), float(r["val_loss"])) for r in rows]
 
 
+def loopback_netns() -> list[str] | None:
+    """Command prefix that runs a command in a new network namespace with only `lo` up, or
+    None where that is not allowed (not root, no unshare / ip)."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return None
+    probe = subprocess.run(["unshare", "--net", "ip", "link", "set", "lo", "up"],
+                           capture_output=True)
+    if probe.returncode != 0:
+        return None
+    return ["unshare", "--net", "sh", "-c", 'ip link set lo up && exec "$@"', "netns"]
+
+
 @pytest.mark.timeout(400)
 def test_two_process_ddp_matches_one_process(tmp_path):
+    netns = loopback_netns()
+    if netns is None:
+        pytest.skip("needs `unshare --net` (root) to keep torchrun's store on loopback")
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER)
     one, two = tmp_path / "one", tmp_path / "two"
     run([sys.executable, str(driver), str(one), str(tmp_path / "r1")], tmp_path)
-    run([sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node",
-         "2", "--master-addr", "127.0.0.1", "--master-port", str(free_loopback_port()),
+    run([*netns, sys.executable, "-m", "torch.distributed.run", "--nnodes", "1",
+         "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+         "--master-port", str(free_loopback_port()),
          str(driver), str(two), str(tmp_path / "r2")], tmp_path)
     a, b = losses(one), losses(two)
     assert len(a) == len(b) == 4  # epochs 0, 2, 4, 6

@@ -8,7 +8,8 @@ Data-parallel on N processes (DDP; gloo on the CPU, nccl with --device cuda), sa
 --batch-size and so the same loss curve as one process (docs/SCALE_OUT.md):
   torchrun --nproc-per-node 2 --master-addr 127.0.0.1 --master-port 29511 \
       -m gran_model.train_cli --data DIR --out MODEL_DIR --threads 1
-Only rank 0 writes MODEL_DIR.
+Only rank 0 writes MODEL_DIR. torchrun's rendezvous store listens on every interface: on
+one host run it inside `unshare --net` (docs/SCALE_OUT.md) to keep it on loopback.
 """
 
 from __future__ import annotations
