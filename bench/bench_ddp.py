@@ -118,7 +118,7 @@ def _mpc_baseline(system, cost, plan, x0, args, w_change, steps: int, rng) -> li
     return times
 
 
-def _mpc_rti(system, cost, w_change, plan, args, steps: int, rng) -> list[float]:
+def _mpc_rti(system, cost, w_change, plan, args, steps: int, rng, parts: dict) -> list[float]:
     rti = RealTimeIteration(system, lambda x0, N, s: (cost, w_change),
                             ILQROptions(u_lower=-args.u_max, u_upper=args.u_max))
     rti.reset(plan, 0)
@@ -128,6 +128,8 @@ def _mpc_rti(system, cost, w_change, plan, args, steps: int, rng) -> list[float]
         t0 = time.perf_counter()
         res = rti.tick(s, xm, u_prev)
         times.append(time.perf_counter() - t0)
+        for key, v in rti.last_timings.items():
+            parts[key] = parts.get(key, 0.0) + v / steps
         x, u_prev = res.X[1], res.U[0]
     return times
 
@@ -210,7 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--mpc-steps", type=int, default=10, help="consecutive MPC steps timed")
     p.add_argument("--line-search-batch", type=int, default=4)
     p.add_argument("--u-max", type=float, default=8.0, help="[m/s^2] control bound")
-    p.add_argument("--coprocess", type=int, default=2,
+    p.add_argument("--coprocess", type=int, default=1,
                    help="CPU-bound co-processes for the loaded plan (0: skip)")
     p.add_argument("--closed-loop", action="store_true",
                    help="closed-loop MPC episode on gran_sim in this process")
@@ -256,7 +258,9 @@ def main(argv: list[str] | None = None) -> dict:
     rng = np.random.default_rng(1)
     steps = min(args.mpc_steps, N - 2)
     tb = _mpc_baseline(base, cost, plans["baseline"], x0, args, w_change, steps, rng)
-    tn = _mpc_rti(fast, cost, w_change, plans["new"], args, steps, rng)
+    parts: dict[str, float] = {}
+    tn = _mpc_rti(fast, cost, w_change, plans["new"], args, steps, rng, parts)
+    out["mpc_tick_timings_new"] = {k: round(v, 4) for k, v in parts.items()}
     out["mpc_step_s_baseline"] = statistics.mean(tb)
     out["mpc_step_s_new"] = statistics.mean(tn)
     out["mpc_step_max_s_new"] = max(tn)
@@ -312,6 +316,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{out['closed_loop_tick_ms']:.1f} ms)")
     for name in variants:
         print(f"timings {name}: {out[f'plan_timings_{name}']}")
+    print(f"RTI tick (mean) [s]: {out['mpc_tick_timings_new']}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)

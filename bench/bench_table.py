@@ -41,9 +41,11 @@ def table(model: dict, ddp: dict) -> str:
     """The markdown table (see module docstring)."""
     gpu = model.get("gpu") or ddp.get("gpu")
     lines = [
-        f"Measured by `make bench` on {time.strftime('%d %b %Y %H:%M UTC', time.gmtime())}, "
-        f"2-core CPU, load average {model.get('load_average', float('nan')):.1f} (model) / "
-        f"{ddp.get('load_average', float('nan')):.1f} (planner) at the start; "
+        f"Written by bench/bench_table.py on {time.strftime('%d %b %Y %H:%M UTC', time.gmtime())} "
+        f"from the two commands above, 2-core CPU shared with other jobs: load average "
+        f"{model.get('load_average', float('nan')):.1f} (model) / "
+        f"{ddp.get('load_average', float('nan')):.1f} (planner) at the start, so absolute "
+        "times are several times those of an idle machine; "
         f"GPU: {'available' if gpu else 'none available, CPU only'}. Baseline = the "
         "reference implementation in the same run (ratios are side by side).",
         "",

@@ -57,7 +57,7 @@ class RTIOptions:
     """Options of one RTI tick (see the module docstring)."""
 
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # step sizes rolled out together
-    refresh: int = 4  # steps re-linearised exactly per tick (most drifted first)
+    refresh: int = 2  # steps re-linearised exactly per tick (most drifted first)
     mu: float = 0.0  # initial regulariser of the backward pass (grows on failure)
 
     def __post_init__(self) -> None:
