@@ -52,7 +52,8 @@ def episode_dir(out: Path, episode_id: str) -> Path:
 
 
 def pending(out: Path, specs: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
-    """Specs whose bag is not complete yet (stale staging directories are removed)."""
+    """Specs whose bag is not complete yet (stale staging directories are removed; raises
+    BagError for an incomplete directory this generator did not write)."""
     todo = []
     for s in specs:
         d = episode_dir(out, s.episode_id)
@@ -60,7 +61,10 @@ def pending(out: Path, specs: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
         if stage.exists():
             shutil.rmtree(stage)
         if d.exists() and not is_complete(d):
-            shutil.rmtree(d)
+            # episodes are written to the staging directory and renamed when complete, so an
+            # incomplete directory here was not written by this generator: never delete it
+            raise BagError(f"{d} exists but is not a complete episode bag (not written by "
+                           "generate_dataset); move it away or choose another --out")
         if not d.exists():
             todo.append(s)
     return todo

@@ -16,7 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
+from gran_common.bagio import BagError
 from gran_common.engine import EngineError, add_engine_arguments, engine_from_args
 
 from .config import SimConfig
@@ -71,6 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from .dataset import generate
+    if args.batch_size < 1 or args.limit < 0:
+        parser.error(f"--batch-size ({args.batch_size}) must be >= 1 and --limit "
+                     f"({args.limit}) >= 0")
+    if getattr(args, "workers", 1) is not None and getattr(args, "workers", 1) < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        parser.error(f"--out {args.out} is a file, not a dataset directory")
     try:
         cfg = build_config(args.material, args.set)
         specs = get_design(args.design)
@@ -78,6 +87,15 @@ def main(argv: list[str] | None = None) -> int:
             specs = specs[:args.limit]
     except (ValueError, TypeError) as err:
         parser.error(str(err))
+    manifest = Path(args.out) / "manifest.json"
+    if args.limit and manifest.is_file():  # never shrink an existing dataset's manifest
+        try:
+            known = int(json.loads(manifest.read_text()).get("num_episodes", 0))
+        except (OSError, ValueError, AttributeError):
+            known = 0
+        if known > len(specs):
+            parser.error(f"{manifest} lists {known} episodes; --limit {args.limit} would "
+                         "shrink it: drop --limit to resume, or use another --out")
     bar = tqdm(total=len(specs), unit="ep", disable=args.no_progress, desc="episodes")
 
     def progress(done: int, total: int) -> None:
@@ -97,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
         print("interrupted: finished episodes are kept; run again to resume", file=sys.stderr)
         return 130
+    except (BagError, OSError) as err:  # e.g. an episode directory it did not write
+        bar.close()
+        print(f"generate_dataset: {err}", file=sys.stderr)
+        return 2
     finally:
         engine.close()
     bar.close()
