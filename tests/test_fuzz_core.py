@@ -189,3 +189,16 @@ def test_hull_of_the_target_outline():
     h = hull(np.vstack([pts, square]))
     assert np.array_equal(h[0], h[-1]) and len(h) == 5  # the square's corners, closed
     assert {tuple(p) for p in h[:-1]} == {tuple(p) for p in square}
+
+
+def test_frames_lost_in_a_burst_are_reported(model):
+    from gran_model.online import OnlineProjector
+    rng = np.random.default_rng(18)
+    proj = OnlineProjector(model)
+    frames = _good_frames(model, rng, 3)
+    proj.add_cloud(0, frames[0], "box")
+    proj.add_cloud(1, frames[1], "box")
+    assert not proj.rejected
+    proj.add_cloud(7, frames[2], "box")  # frames 2..6 never arrived
+    assert proj.rejected == ["clouds of frames 2..6 never arrived (dropped by a full queue "
+                             "in a burst?)"]

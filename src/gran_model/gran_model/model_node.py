@@ -98,6 +98,8 @@ def main(args: list[str] | None = None) -> int:
                 step = stamp_to_step(msg.header.stamp.sec, msg.header.stamp.nanosec, self.dt)
                 pos = cloud_positions(msg)
                 self.publish_states(self.online.add_cloud(step, pos, msg.header.frame_id))
+                while self.online.rejected:  # e.g. frames lost in a burst
+                    self.warn(self.online.rejected.pop(0))
             except (BadInput, CloudError, ValueError) as why:
                 self.dropped += 1
                 self.warn(f"dropped cloud: {why}")

@@ -57,6 +57,7 @@ class OnlineProjector:
         self.max_command = float(max_command)  # m/s^2
         self.max_coord = float(max_coord)  # m, bound on every position taken in
         self.rejected: list[str] = []  # reasons of dropped predictions (the node logs them)
+        self.last_cloud_step: int | None = None
         self.clouds: dict[int, np.ndarray] = {}
         self.boxes: dict[int, np.ndarray] = {}
         self.states: dict[int, Projected] = {}
@@ -85,6 +86,12 @@ class OnlineProjector:
         self.validate(positions, frame_id)
         if step == 0 and self.states:  # a new episode (a cloud or box of frame 0 may come
             self.reset()               # first: the other one then joins it, not resets)
+        last = self.last_cloud_step
+        if last is not None and step > last + 1 and step - last < 10 * self.keep:
+            # frames in between never arrived: a burst beyond a queue's depth, or a lost link
+            self.rejected.append(f"clouds of frames {last + 1}..{step - 1} never arrived "
+                                 "(dropped by a full queue in a burst?)")
+        self.last_cloud_step = step if last is None or step > last or step == 0 else last
         self.clouds[step] = positions
         _bounded(self.clouds, self.keep)
         return self._join(step)
