@@ -238,8 +238,10 @@ def test_two_node_cluster_survives_killed_worker(cluster, local_reference, tmp_p
                 os.kill(pids[0], signal.SIGKILL)
                 killed = pids[0]
         time.sleep(0.1)
+    outside = cluster.listening_outside_loopback()  # now with the workers running jobs
     stdout, stderr = driver.communicate(timeout=300)
     assert killed is not None, f"no running job was seen to kill: {stderr[-2000:]}"
+    assert not outside, outside
     assert driver.returncode == 0, stderr[-3000:] + cluster.log()
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["generated"] == NUM_EPISODES and summary["skipped"] == 0
