@@ -423,3 +423,19 @@ def test_bad_parameters_and_files_give_one_line_errors(tmp_path):
         res = subprocess.run(args, capture_output=True, text=True, env=node_env(), timeout=120)
         assert res.returncode == 2, (exe, params, res.returncode, res.stderr[-2000:])
         assert "Traceback" not in res.stderr and word in res.stderr, (exe, res.stderr[-2000:])
+
+
+def test_ctrl_c_during_start_up_ends_without_a_traceback(tmp_path):
+    """SIGINT while a node is still importing or starting (loading the model, compiling
+    Taichi) ends it quietly."""
+    model = make_tiny_model_dir(tmp_path / "model")
+    rng = np.random.default_rng(5)
+    for pkg, exe, params in (("gran_ddp", "ddp_node", [f"model_dir:={model}"]),
+                             ("gran_sim", "sim_node", ["n_particles:=64"])):
+        args = ["--ros-args"] + [x for p in params for x in ("-p", p)]
+        proc = RosRun(pkg, exe, *args, log_dir=tmp_path)
+        time.sleep(float(rng.uniform(1.5, 3.0)))
+        rc = proc.stop(signal.SIGINT, timeout=30)
+        log = proc.log()
+        assert "Traceback" not in log, (exe, log[-2000:])
+        assert rc in (0, 130, -signal.SIGINT), (exe, rc, log[-2000:])

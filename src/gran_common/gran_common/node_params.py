@@ -110,3 +110,22 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def quiet_interrupt(prog: str) -> Any:
+    """Decorator of an executable's main: Ctrl-C at any moment (also while its imports or
+    start-up run, before spin_node takes over) ends it with "<prog>: interrupted" on stderr
+    and exit code 130, not a traceback."""
+    import functools
+    import sys
+
+    def wrap(main: Any) -> Any:
+        @functools.wraps(main)
+        def run(*args: Any, **kwargs: Any) -> int:
+            try:
+                return main(*args, **kwargs)
+            except KeyboardInterrupt:
+                print(f"{prog}: interrupted", file=sys.stderr)
+                return 130
+        return run
+    return wrap

@@ -24,7 +24,14 @@ import sys
 import threading
 import time
 
-from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
+from gran_common.node_params import (
+    ParamSpec,
+    declare,
+    help_text,
+    quiet_interrupt,
+    spin_node,
+    wants_help,
+)
 
 SPECS = [
     ParamSpec("model_dir", "", "model directory (required)"),
@@ -47,6 +54,7 @@ SPECS = [
 ]
 
 
+@quiet_interrupt("ddp_node")
 def main(args: list[str] | None = None) -> int:
     if wants_help(args):
         print(help_text("gran_ddp ddp_node", __doc__.strip().splitlines()[0], SPECS))

@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+from gran_common.node_params import quiet_interrupt
+
 MODES = {"open_loop": 0, "feedback": 1, "mpc": 2}
 PROCS = ("record", "sim", "model", "ddp")
 
@@ -129,6 +131,7 @@ def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
 
+@quiet_interrupt("closed_loop")
 def main(argv: list[str] | None = None) -> int:
     from gran_common.threads import apply_thread_policy
     apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1

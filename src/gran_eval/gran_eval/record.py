@@ -26,6 +26,7 @@ import sys
 import time
 from typing import Any
 
+from gran_common.node_params import quiet_interrupt
 from gran_eval.recording import (
     RECORDER_DEPTH,
     STORAGES,
@@ -179,6 +180,7 @@ def drain(executor: Any, rec: BagRecorder, idle_spins: int = 3, limit: float = 2
         idle = idle + 1 if rec.total == before else 0
 
 
+@quiet_interrupt("record")
 def main(argv: list[str] | None = None) -> int:
     from gran_common.threads import apply_thread_policy
     apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1

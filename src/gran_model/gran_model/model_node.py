@@ -13,7 +13,14 @@ from __future__ import annotations
 
 import sys
 
-from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
+from gran_common.node_params import (
+    ParamSpec,
+    declare,
+    help_text,
+    quiet_interrupt,
+    spin_node,
+    wants_help,
+)
 
 SPECS = [
     ParamSpec("model_dir", "", "model directory (state_dict + metadata.json); required"),
@@ -28,6 +35,7 @@ SPECS = [
 ]
 
 
+@quiet_interrupt("model_node")
 def main(args: list[str] | None = None) -> int:
     from gran_common.threads import apply_thread_policy
     apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1

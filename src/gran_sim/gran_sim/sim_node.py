@@ -18,7 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from gran_common.node_params import ParamSpec, declare, help_text, spin_node, wants_help
+from gran_common.node_params import (
+    ParamSpec,
+    declare,
+    help_text,
+    quiet_interrupt,
+    spin_node,
+    wants_help,
+)
 
 SPECS = [
     ParamSpec("material", "ngf", "constitutive model", choices=("ngf", "dp")),
@@ -78,6 +85,7 @@ def load_accels(path: str, settle_frames: int) -> dict[int, float]:
     return {settle_frames - 1 + i: float(a) for i, a in enumerate(seq)}
 
 
+@quiet_interrupt("sim_node")
 def main(args: list[str] | None = None) -> int:
     from gran_common.threads import apply_thread_policy
     apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
