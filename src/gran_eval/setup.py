@@ -26,6 +26,9 @@ setup(
             "evaluate = gran_eval.evaluate_cli:main",
             "closed_loop = gran_eval.closed_loop:main",
             "suite = gran_eval.suite:main",
+            "settle = gran_eval.settle:main",
+            "target_baselines = gran_eval.target_baselines:main",
+            "results = gran_eval.results:main",
         ],
     },
 )

@@ -6,7 +6,9 @@ gran_common.engine TaskEngine: a local process pool (--workers) or Ray (a privat
 instance, or a cluster with --address; OUT must then be a directory every node sees). Each
 run holds a gran_common.ros_domain lease, a ROS_DOMAIN_ID that no other run on its host
 holds, and discovers on loopback only, so parallel runs never cross-talk. The results of all
-cases go to OUT/suite_results.json (rewritten atomically after each case).
+cases go to OUT/suite_results.json (rewritten atomically after each case). After a run that
+was evaluated, `ros2 run gran_eval settle --run` scores it settled (report/settled.json, in
+the case's row as "settled"; --no-settle skips it).
 
 Resumable: a case whose run directory has a summary.json that the suite completed (closed_loop
 writes it, success or failure, and the suite adds the exit code once closed_loop returned) is
@@ -48,6 +50,7 @@ class SuiteCase:
     run_dir: str
     closed_loop_args: tuple[str, ...] = ()
     timeout_s: float = 1800.0
+    settle: bool = True  # score the run settled (gran_eval.settle) after closed_loop
 
 
 def expand_targets(items: list[str]) -> list[str]:
@@ -82,8 +85,8 @@ def target_label(target: str) -> str:
 
 
 def make_cases(model: str, targets: list[str], modes: list[str], out: Path,
-               closed_loop_args: tuple[str, ...] = (), timeout_s: float = 1800.0
-               ) -> list[SuiteCase]:
+               closed_loop_args: tuple[str, ...] = (), timeout_s: float = 1800.0,
+               settle: bool = True) -> list[SuiteCase]:
     """The (target, mode) cases in target-major order; run directories OUT/runs/<t>__<mode>."""
     bad = [m for m in modes if m not in MODES]
     if bad:
@@ -93,7 +96,7 @@ def make_cases(model: str, targets: list[str], modes: list[str], out: Path,
         raise ValueError(f"targets with the same name {labels}: give them distinct file names")
     return [SuiteCase(f"{lab}__{mode}", t, mode, str(Path(model).resolve()),
                       str((out / "runs" / f"{lab}__{mode}").resolve()), closed_loop_args,
-                      timeout_s)
+                      timeout_s, settle)
             for t, lab in zip(targets, labels) for mode in modes]
 
 
@@ -111,6 +114,11 @@ def _case_result(case: SuiteCase, summary: dict[str, Any]) -> dict[str, Any]:
     metrics = Path(case.run_dir) / "report" / "metrics.json"
     if metrics.is_file():
         res["metrics"] = json.loads(metrics.read_text())
+    settled = Path(case.run_dir) / "report" / "settled.json"
+    if settled.is_file():
+        res["settled"] = json.loads(settled.read_text())
+    elif "settle_error" in summary:
+        res["settle_error"] = summary["settle_error"]
     return res
 
 
@@ -144,6 +152,16 @@ def run_case(case: SuiteCase) -> dict[str, Any]:
                 rc: int | None = proc.returncode
             except subprocess.TimeoutExpired:
                 rc = None
+            settle_rc = None
+            if case.settle and rc == 0 and (run_dir / "report" / "metrics.json").is_file():
+                log.flush()  # the settled score: re-simulated offline (gran_eval.settle)
+                try:
+                    settle_rc = subprocess.run(
+                        ["ros2", "run", "gran_eval", "settle", "--run", str(run_dir)],
+                        stdout=log, stderr=subprocess.STDOUT, env=env,
+                        timeout=case.timeout_s).returncode
+                except subprocess.TimeoutExpired:
+                    settle_rc = "timeout"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
     else:  # closed_loop refused its arguments or was cut off by the timeout
@@ -152,6 +170,9 @@ def run_case(case: SuiteCase) -> dict[str, Any]:
     summary.setdefault("domain_id", str(lease.domain_id))
     summary["suite_host"] = os.uname().nodename
     summary["suite_exit_code"] = rc
+    if settle_rc not in (None, 0):
+        summary["settle_error"] = (f"settle exited with {settle_rc}; see "
+                                   f"{run_dir / 'suite_case.log'}")
     tmp = summary_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(summary, indent=1))
     os.replace(tmp, summary_path)
@@ -191,6 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-evaluate", action="store_true")
     g.add_argument("--case-timeout", type=float, default=1800.0,
                    help="[s] per case (the run is then recorded as failed)")
+    p.add_argument("--no-settle", action="store_true",
+                   help="skip the settled score (gran_eval settle) after each run")
     return p
 
 
@@ -210,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--model {args.model}: no metadata.json there")
         targets = expand_targets(args.targets)
         cases = make_cases(args.model, targets, args.modes, out, tuple(extra),
-                           args.case_timeout)
+                           args.case_timeout, settle=not (args.no_settle or args.no_evaluate))
         engine = engine_from_args(args)
     except (ValueError, EngineError) as err:
         print(f"suite: {err}", file=sys.stderr)
