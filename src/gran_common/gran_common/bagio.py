@@ -221,8 +221,27 @@ def make_command(step: int, accel: float, t_ns: int, mode: int, feedforward: flo
         nominal_state=np.asarray([] if nominal_state is None else nominal_state, dtype=np.float64))
 
 
+def episode_custom_info(path: str | Path) -> dict:
+    """The whole info dict that `write_episode` stores in the bag's custom data
+    ("gran/episode" in metadata.yaml: also the keys the EpisodeInfo message has no field
+    for, e.g. the plan and target of an on-policy episode); {} when absent or unreadable."""
+    import yaml
+
+    meta = Path(path) / "metadata.yaml"
+    try:
+        doc = yaml.safe_load(meta.read_text())
+        raw = doc["rosbag2_bagfile_information"]["custom_data"]["gran/episode"]
+        info = json.loads(raw)
+    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
 def read_episode(path: str | Path) -> EpisodeData:
-    """Read an episode bag written by `write_episode` (or recorded from the simulator node)."""
+    """Read an episode bag written by `write_episode` (or recorded from the simulator node).
+
+    ``info`` holds the EpisodeInfo message's fields, and the other keys of the info that
+    `write_episode` stored (:func:`episode_custom_info`)."""
     path = Path(path)
     clouds: dict[int, np.ndarray] = {}
     states: dict[int, Any] = {}
@@ -255,6 +274,7 @@ def read_episode(path: str | Path) -> EpisodeData:
     box_vel = np.array([[states[k].vx, states[k].vy] for k in range(F)])
     box_acc = np.array([[states[k].ax, states[k].ay] for k in range(F)])
     accel = np.array([cmds.get(k, box_acc[k + 1, 0]) for k in range(F - 1)])
+    info = {**{k: v for k, v in episode_custom_info(path).items() if k not in info}, **info}
     return EpisodeData(positions=np.stack([clouds[k] for k in range(F)]), box_pos=box_pos,
                        box_vel=box_vel, accel=accel, walls=walls, info=info, box_acc=box_acc)
 

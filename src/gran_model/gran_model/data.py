@@ -324,8 +324,9 @@ def load_dataset(directory: str | Path, limit: int | None = None) -> tuple[list[
 
     Layout (docs/ARCHITECTURE.md): DIR/manifest.json and DIR/episodes/<episode_id>/ (one
     rosbag2 bag, read with gran_common.bagio.read_episode; the entry's "path" relative to DIR
-    if given) or DIR/episodes/<episode_id>.npz. Episodes whose manifest status is not
-    ok/done (e.g. "pending") are skipped.
+    if given, or absolute, e.g. a dataset that lists another's episodes) or
+    DIR/episodes/<episode_id>.npz (or the .npz file the entry's "path" names). Episodes
+    whose manifest status is not ok/done (e.g. "pending") are skipped.
 
     Returns:
         (episodes, info) with info = {"manifest_sha256", "directory", "episode_ids"}.
@@ -351,6 +352,8 @@ def load_dataset(directory: str | Path, limit: int | None = None) -> tuple[list[
         bag = directory / str(e.get("path", f"episodes/{ep_id}"))
         if npz.is_file():
             ep = load_episode_npz(npz)
+        elif bag.suffix == ".npz" and bag.is_file():  # an entry pointing at an .npz file
+            ep = load_episode_npz(bag)
         elif bag.is_dir():
             if read_episode is None:
                 try:

@@ -350,8 +350,10 @@ def pca_quality(pca: PCABasis, train_eps: Sequence[Any], val_eps: Sequence[Any]
             "val_reconstruction_rmse": mean_rmse(val_eps)}
 
 
-def prepare(episodes: Sequence[Any], cfg: TrainConfig) -> dict[str, Any]:
-    """Split, fit PCA on the training episodes, reduce, window. Deterministic."""
+def prepare(episodes: Sequence[Any], cfg: TrainConfig, pca: PCABasis | None = None
+            ) -> dict[str, Any]:
+    """Split, fit PCA on the training episodes (or use the given ``pca``, e.g. the basis of
+    a model being fine-tuned), reduce, window. Deterministic."""
     eps = [as_episode(e, name=f"episode {i}") for i, e in enumerate(episodes)]
     if len(eps) < 1:
         raise ValueError("training needs at least one episode")
@@ -368,8 +370,12 @@ def prepare(episodes: Sequence[Any], cfg: TrainConfig) -> dict[str, Any]:
     if not val_idx:  # a single episode: validate on it (stated in the metadata)
         val_idx = list(train_idx)
     dt = episode_frame_dt(eps)
-    pca = fit_pca([eps[i].positions for i in train_idx],
-                  num_modes=None if cfg.variance else cfg.num_modes, variance=cfg.variance)
+    if pca is None:
+        pca = fit_pca([eps[i].positions for i in train_idx],
+                      num_modes=None if cfg.variance else cfg.num_modes, variance=cfg.variance)
+    elif pca.num_particles != eps[0].positions.shape[1]:
+        raise ValueError(f"the given PCA basis has {pca.num_particles} particles, the "
+                         f"episodes {eps[0].positions.shape[1]}")
     red = [reduce_episode(e, pca, cfg.num_box_particles, wall_sampling=cfg.wall_sampling)
            for e in eps]
     train_red = [red[i] for i in train_idx]
@@ -389,6 +395,7 @@ def train(
     command_line: str = "",
     progress: bool = True,
     max_epochs: int | None = None,
+    init_model: LearnedModel | None = None,
 ) -> TrainResult:
     """Train a LearnedModel and write the model directory.
 
@@ -401,6 +408,9 @@ def train(
         command_line: the command that started the training (stored in the metadata).
         progress: show a tqdm progress bar.
         max_epochs: stop after this many epochs in this call (for tests of resume).
+        init_model: fine-tune this model: its PCA basis is kept (not refitted), its weights
+            and normalisation statistics are the starting point; its GNN configuration must
+            be the one ``cfg`` gives (else ValueError naming the fields).
 
     Under torchrun (WORLD_SIZE > 1) the processes train one model data-parallel (module
     docstring); cfg.batch_size is the global batch.
@@ -413,7 +423,7 @@ def train(
     dist_info = init_distributed(cfg.device)
     try:
         return _train(episodes, cfg, Path(out_dir), resume, dataset_info, command_line,
-                      progress and dist_info.is_main, max_epochs, dist_info)
+                      progress and dist_info.is_main, max_epochs, dist_info, init_model)
     finally:
         if dist_info.owns_group:
             import torch.distributed as dist
@@ -423,7 +433,8 @@ def train(
 
 def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
            dataset_info: dict[str, Any] | None, command_line: str, progress: bool,
-           max_epochs: int | None, dist_info: DistInfo) -> TrainResult:
+           max_epochs: int | None, dist_info: DistInfo,
+           init_model: LearnedModel | None = None) -> TrainResult:
     """train() in one process of `dist_info` (see train)."""
     from tqdm.auto import tqdm
 
@@ -434,7 +445,7 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    prep = prepare(episodes, cfg)
+    prep = prepare(episodes, cfg, pca=None if init_model is None else init_model.pca)
     pca: PCABasis = prep["pca"]
     train_red, val_red = prep["train_red"], prep["val_red"]
     if cfg.max_val_episodes > 0:
@@ -446,6 +457,13 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
     gcfg = cfg.gns_config(pca.num_modes, prep["dt"])
     gns = GNS(gcfg, stats)
     model = LearnedModel(gns, pca, train_red[_default_box_index(train_red)].box_particles)
+    if init_model is not None:  # fine-tune: start from its weights and statistics
+        want, have = dataclasses.asdict(gcfg), dataclasses.asdict(init_model.config)
+        diff = sorted(k for k in want if want[k] != have.get(k))
+        if diff:
+            raise ValueError(f"cannot fine-tune model {init_model.model_id}: its GNN config "
+                             f"differs from the training config in {diff}")
+        model.load_state_dict(init_model.state_dict())
     model.to(dev)
     train_t = _Tensors(train_w, np.stack([r.box_particles for r in train_red]), dev)
     val_t = _Tensors(val_w, np.stack([r.box_particles for r in val_red]), dev)
@@ -500,7 +518,8 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
         "training": {"config": cfg.to_dict(), "train_episodes": train_ids,
                      "val_episodes": val_ids,
                      "val_is_train": prep["val_idx"] == prep["train_idx"],
-                     "num_train_windows": len(train_w), "num_val_windows": len(val_w)},
+                     "num_train_windows": len(train_w), "num_val_windows": len(val_w),
+                     "init_model": None if init_model is None else init_model.model_id},
         "dataset": dict(dataset_info or {}),
         "command_line": command_line,
         "pca_quality": pca_quality(pca, [prep["episodes"][i] for i in prep["train_idx"]],

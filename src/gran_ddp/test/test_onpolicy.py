@@ -1,0 +1,202 @@
+"""On-policy aggregation loop (gran_ddp.onpolicy): a tiny end-to-end run with an interrupted
+round and its resume, the dataset it aggregates, and the refusal of evaluation targets.
+
+Set-up at a tiny size: 120 particles, episodes of 30 controlled steps, a base dataset of two
+simulated design episodes, one tuning and one evaluation target made by the simulator
+(gran_ddp.target_suite), and a tiny model trained for two epochs on the base dataset.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gran_common.engine import LocalEngine
+from gran_ddp.onpolicy import (
+    OnPolicyConfig,
+    OnPolicyError,
+    execute_plan,
+    load_tuning_targets,
+    run_onpolicy,
+)
+from gran_ddp.target_suite import MotionSpec
+
+torch.set_num_threads(1)
+
+STEPS = 30  # controlled steps of the tiny episodes and targets
+CFG = OnPolicyConfig(rounds=2, fine_tune_epochs=1, max_iterations=2)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from gran_ddp.target_suite import write_suite
+    from gran_model.data import load_dataset
+    from gran_model.training import TrainConfig, train
+    from gran_sim.config import SimConfig
+    from gran_sim.dataset import generate
+    from gran_sim.design import get_design
+
+    root = tmp_path_factory.mktemp("onpolicy")
+    cfg = SimConfig().with_overrides(scene={"n_particles": 120}).replace(
+        controlled_steps=STEPS)
+    generate(root / "data", get_design("small")[:2], cfg, "small", batch_size=2,
+             command="test")
+    specs = [MotionSpec("tune_tiny", "push", 1, {"a1": 3.0, "n1": 5, "n2": 3}, 0.35, 301,
+                        "tuning", "tiny push to +x"),
+             MotionSpec("eval_tiny", "push", -1, {"a1": 3.0, "n1": 5, "n2": 3}, 0.40, 302,
+                        "eval", "tiny push to -x")]
+    write_suite(root / "suite", cfg, specs, batch_size=2, min_rest=10)
+    episodes, info = load_dataset(root / "data")
+    train(episodes, TrainConfig(num_modes=4, num_box_particles=6, latent=16, mlp_hidden=16,
+                                mp_steps=1, epochs=2, batch_size=32, threads=1),
+          root / "model", dataset_info=info, progress=False)
+    return root
+
+
+class _Interrupted(Exception):
+    pass
+
+
+class _InterruptingEngine(LocalEngine):
+    """Runs the tasks in this process; in round ``at_round`` it dies after the first task
+    (a killed run)."""
+
+    def __init__(self, at_round: int) -> None:
+        super().__init__(1)
+        self.at_round = at_round
+
+    def map_unordered(self, fn, items):
+        for i, item in enumerate(items):
+            if i == 1 and item.info["round"] == self.at_round:
+                raise _Interrupted(f"killed in round {self.at_round}")
+            yield i, fn(item)
+
+
+def _files(d: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(d)): (p.stat().st_mtime_ns, p.stat().st_size)
+            for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_end_to_end_with_an_interrupted_round_resumed(setup):
+    from gran_common.bagio import read_episode
+    from gran_model.model_io import load_model
+    from gran_sim.config import SimConfig
+    from gran_sim.episodes import run_episodes
+
+    root = setup
+    out = root / "out"
+    base_before = _files(root / "data")
+    with pytest.raises(_Interrupted):
+        run_onpolicy(root / "model", root / "data", [root / "suite"], out, CFG,
+                     engine=_InterruptingEngine(at_round=1))
+    rows = json.loads((out / "rounds.json").read_text())["rounds"]
+    assert [r["round"] for r in rows] == [0] and rows[0]["training"] is not None
+    kept = out / "data" / "episodes" / "onpolicy-r01-tune_tiny-open_loop"
+    assert (kept / "metadata.yaml").is_file()  # round 1's first execution finished
+    assert not (out / "data" / "episodes" / "onpolicy-r01-tune_tiny-feedback").exists()
+    kept_files = _files(kept)
+    plan_file = out / "rounds" / "r01" / "plans" / "tune_tiny.npz"
+    plan_stat = plan_file.stat().st_mtime_ns
+    with pytest.raises(OnPolicyError, match="fine_tune_epochs"):  # other settings: refused
+        run_onpolicy(root / "model", root / "data", [root / "suite"], out,
+                     OnPolicyConfig(rounds=2, fine_tune_epochs=3, max_iterations=2))
+
+    rows = run_onpolicy(root / "model", root / "data", [root / "suite"], out, CFG)
+    assert [r["round"] for r in rows] == [0, 1, 2]
+    assert _files(kept) == kept_files and plan_file.stat().st_mtime_ns == plan_stat
+    assert _files(root / "data") == base_before  # nothing of the base rewritten
+    # one model per round, fine-tuned from the previous one, the PCA basis kept
+    m0 = load_model(root / "model")
+    for k in (1, 2):
+        assert rows[k]["model_dir"] == str(out / "models" / f"r{k:02d}")
+        assert rows[k - 1]["training"]["init_model"] == rows[k - 1]["model_id"]
+        assert rows[k]["model_id"] == rows[k - 1]["training"]["model_id"]
+        mk = load_model(out / "models" / f"r{k:02d}")
+        np.testing.assert_array_equal(mk.pca.W, m0.pca.W)
+    assert rows[2]["training"] is None  # the last row plans only
+    for r in rows:
+        assert [(x["target"], x["mode"]) for x in r["executions"]] == [
+            ("tune_tiny", "open_loop"), ("tune_tiny", "feedback")]
+        for x in r["executions"]:
+            assert 0 < x["A_D_mm"] < 1e3 and 0 < x["rollout_full_mean_mm"] < 1e5
+            assert x["peak_u"] <= CFG.u_max + 1e-12
+        assert set(r["summary"]) == {"open_loop", "feedback"}
+    assert rows[0]["executions"][0]["peak_feedback"] == 0.0  # open loop
+    assert rows[0]["executions"][1]["peak_feedback"] > 0.0  # the gains act
+    # the aggregated dataset: base (by path) + 3 rounds x 2 executions
+    manifest = json.loads((out / "data" / "manifest.json").read_text())
+    src = [e["source"] for e in manifest["episodes"]]
+    assert src == ["base"] * 2 + ["onpolicy"] * 6 and manifest["num_onpolicy"] == 6
+    assert all(Path(e["path"]).is_absolute() for e in manifest["episodes"][:2])
+    # an episode records its plan, target and seed; its commands re-simulated give its frames
+    ep = read_episode(out / "data" / "episodes" / "onpolicy-r02-tune_tiny-open_loop")
+    info = ep.info["onpolicy"]
+    assert info["round"] == 2 and info["target"] == "tune_tiny" and info["mode"] == "open_loop"
+    assert info["target_split"] == "tuning" and Path(info["plan_file"]).is_file()
+    assert info["model_id"] == rows[2]["model_id"] and ep.info["seed"] == 301
+    with np.load(info["plan_file"]) as p:
+        np.testing.assert_allclose(ep.accel[-STEPS:], np.clip(p["U"][:, 0], -8, 8))
+    cfg = SimConfig.from_dict(ep.info["config"])
+    again = run_episodes(cfg, ep.accel[None], [ep.info["seed"]],
+                         widths=[ep.info["box_width"]], batch_size=1)[0]
+    np.testing.assert_allclose(again.positions[-1], ep.positions[-1], atol=1e-9)
+    a_d = 1e3 * np.sqrt(np.mean(np.sum((again.positions[-1] - load_tuning_targets(
+        [root / "suite"])[0][1].positions) ** 2, -1)))
+    assert a_d == pytest.approx(rows[2]["executions"][0]["A_D_mm"], rel=1e-9)
+    table = (out / "rounds.md").read_text()
+    assert table.count("| tune_tiny |") == 6 and "| 2 |" in table
+
+
+def test_only_tuning_targets_are_used(setup, tmp_path, capsys):
+    from gran_ddp.onpolicy_cli import main
+    from gran_ddp.targets import load_target
+
+    root = setup
+    pairs = load_tuning_targets([root / "suite"])  # a suite root: its tuning/ folder only
+    assert [t.name for _, t in pairs] == ["tune_tiny"]
+    ev = root / "suite" / "eval" / "eval_tiny.npz"
+    with pytest.raises(OnPolicyError, match=r"split 'eval'.*tuning targets only"):
+        load_tuning_targets([root / "suite" / "tuning", ev])
+    with pytest.raises(OnPolicyError, match="evaluation preset"):
+        load_tuning_targets(["example1"])
+    # a target of the evaluation suite relabelled as tuning is still refused by its name
+    t = load_target(ev)
+    t.name, t.meta["split"] = "jab_neg", "tuning"
+    t.save(tmp_path / "jab_neg.npz")
+    with pytest.raises(OnPolicyError, match="named like an evaluation target"):
+        load_tuning_targets([tmp_path / "jab_neg.npz"])
+    rc = main(["--model", str(root / "model"), "--data", str(root / "data"), "--targets",
+               str(ev), "--out", str(tmp_path / "o"), "--rounds", "1"])
+    assert rc == 2 and "split 'eval'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before anything was written
+
+
+def test_execution_is_deterministic_and_refuses_a_wrong_config(setup, tmp_path):
+    """The same task twice gives the same episode; a target whose config does not give its
+    own initial frames is refused (the plan would start from another state)."""
+    import dataclasses
+
+    from gran_ddp.onpolicy import ExecutionTask, plan_target
+    from gran_ddp.targets import load_target
+    from gran_model.model_io import load_model
+
+    root = setup
+    out = tmp_path / "plan.npz"
+    model = load_model(root / "model")
+    tgt = root / "suite" / "tuning" / "tune_tiny.npz"
+    summary = plan_target(model, load_target(tgt), out, CFG)
+    assert summary["horizon"] == STEPS and plan_target(model, None, out, CFG) == summary
+    task = ExecutionTask(str(tmp_path / "a"), str(tgt), str(out), "feedback", model.pca,
+                         model.history, 8.0, {"round": 0})
+    first = execute_plan(task)
+    second = execute_plan(dataclasses.replace(task, episode_dir=str(tmp_path / "b")))
+    assert first == {**second, "episode_id": first["episode_id"]}
+    t = load_target(tgt)
+    t.meta["seed"] = 999
+    t.save(tmp_path / "tune_tiny.npz")
+    with pytest.raises(OnPolicyError, match="does not reproduce its initial frames"):
+        execute_plan(dataclasses.replace(task, target_file=str(tmp_path / "tune_tiny.npz"),
+                                         episode_dir=str(tmp_path / "c")))
