@@ -107,6 +107,11 @@ def _check(out: Path, kids: set[int], rc: int, expect_success: bool) -> dict:
     texts += [p.read_text() for p in (out / "logs").glob("*.log")]
     assert not any("Traceback" in t for t in texts), [t[-1500:] for t in texts
                                                       if "Traceback" in t][0]
+    if expect_success is None:
+        expect_success = summary["success"]
+        with Reader(bag) as reader:
+            n = sum(c.msgcount for c in reader.connections if c.topic == "/gran/box_state")
+        assert (n == STEPS + 6) is expect_success, (n, summary)
     assert summary["success"] is expect_success, summary
     if not expect_success:
         assert summary["failure"], summary
@@ -143,7 +148,10 @@ def test_sigint_of_closed_loop_itself(setup, tmp_path):
     pytest.param("model", "INT", True, id="model-INT", marks=pytest.mark.slow),
     pytest.param("sim", "INT", False, id="sim-INT", marks=pytest.mark.slow),
     pytest.param("record", "KILL", False, id="record-KILL", marks=pytest.mark.slow),
-    pytest.param("record", "INT", False, id="record-INT", marks=pytest.mark.slow),
+    # a Ctrl-C'd recorder drains its queues for up to 2 s: on a fast machine the short
+    # episode may end within them, and the run is then complete (None: either outcome, as
+    # long as summary.json agrees with the bag)
+    pytest.param("record", "INT", None, id="record-INT", marks=pytest.mark.slow),
 ])
 def test_fault_of_a_child(setup, tmp_path, name, sig, ok):
     out = tmp_path / "run"
@@ -152,7 +160,9 @@ def test_fault_of_a_child(setup, tmp_path, name, sig, ok):
     proc.wait(240)
     s = _check(out, kids, proc.returncode, expect_success=ok)
     assert s["faults"][0]["process"] == name
-    if ok:  # the simulator braked without the model / planner and finished the episode
+    if ok is None:
+        pass  # checked in _check: the outcome agrees with the bag
+    elif ok:  # the simulator braked without the model / planner and finished the episode
         assert s["frames"] == STEPS + 6 and s["exited"][name] is not None
     else:
-        assert f"{name} exited" in s["failure"]
+        assert f"{name} exited" in s["failure"] or "the bag holds" in s["failure"], s

@@ -165,6 +165,7 @@ def _model_node_fuzz(tmp_path, seed, rounds):
                         pb.publish(BoxState(step=step, x=0.5, y=0.0))
                         pu.publish(BoxCommand(step=step, accel_x=0.5))
                         sent += 2
+                spin_until(ex, lambda: False, 0.5)  # the bad ones are taken before the burst
                 for _ in range(50 * rounds):  # a burst of duplicates of an old frame
                     pu.publish(BoxCommand(step=2, accel_x=0.25))
                     sent += 1

@@ -215,6 +215,10 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, old[1])
         summary["wall_time_s"] = round(time.monotonic() - t_start, 1)
         summary["exit_codes"] = {k: p.proc.returncode for k, p in procs.items()}
+    if rc == 0:  # a recorder stopped during the episode leaves a bag without its end
+        why = _bag_incomplete(out / "bag", summary.get("frames", 0))
+        if why:
+            summary["failure"], rc = why, 1
     if rc == 0 and not args.no_evaluate:
         from gran_eval.evaluate_cli import main as evaluate
         rc = evaluate([str(out / "bag"), "--target", args.target, "--model", args.model,
@@ -352,12 +356,36 @@ def _drive(args, procs, summary, t_start) -> int:
                 break
         ep.close()
         _pause(node, 1.0)  # let the last messages reach the recorder
+        for name in ("record", "sim"):
+            if not procs[name].alive():
+                raise RunFailed(f"{name} exited (code {procs[name].proc.returncode}) during "
+                                f"the episode; see {procs[name].log_path}")
         safe = sum(1 for c in commands.values() if c.mode == BoxCommand.MODE_SAFE)
         summary.update(frames=len(states), commands=len(commands), safe_commands=safe)
         return 0
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _bag_incomplete(bag: Path, frames: int) -> str:
+    """'' if the bag holds a box state of every one of the episode's `frames`, else why."""
+    from gran_common import topics
+    from gran_common.bagio import BagError, is_complete
+    try:
+        from rosbags.rosbag2 import Reader
+        if not is_complete(bag):
+            return f"the bag {bag} was not closed (the recorder was killed?)"
+        with Reader(bag) as reader:
+            n = sum(c.msgcount for c in reader.connections if c.topic == topics.BOX_STATE)
+    except (BagError, OSError, ValueError) as err:
+        return f"the bag {bag} cannot be read: {err}"
+    except Exception as err:  # noqa: BLE001 - rosbags raises its own types
+        return f"the bag {bag} cannot be read: {type(err).__name__}: {err}"
+    if n < frames:
+        return (f"the bag holds {n} of the episode's {frames} frames (the recorder stopped "
+                "during the episode?)")
+    return ""
 
 
 def _pause(node, seconds: float) -> None:
