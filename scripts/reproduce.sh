@@ -1,31 +1,100 @@
 #!/usr/bin/env bash
-# `make reproduce`: the full pipeline from nothing: the paper's 324-episode dataset,
-# reference-size training, both example targets, each in open-loop (the paper), feedback
-# and MPC modes, and the table of results (runs/reproduce/table.md).
+# `make reproduce`: the whole pipeline from nothing, results generated, not copied:
+#   dataset -> model (+ its held-out evaluation) -> target suite (make_targets --suite)
+#   -> per-target baselines (target_baselines) -> suite (every evaluation target x MODES,
+#   each run scored settled) -> results/ (results.json, RESULTS.md, figures) -> README block.
+# The wall time of every stage goes to $RESULTS/timings.json (and into results.json).
+# Resumable: the dataset and the suite resume, a trained model / written targets are kept
+# (delete $OUT/model or $OUT/targets to redo them); a kept stage keeps its recorded time.
+#
+# Configuration (environment variables, defaults in brackets):
+#   OUT [runs/reproduce]      work directory (data/, model/, targets/, baselines.json, suite/)
+#   RESULTS [results]         results directory; the README block is spliced only when it is
+#                             the repository's results/ (SPLICE_README=1/0 overrides)
+#   ENGINE [local] WORKERS [2] engine and parallel cases / dataset workers (local or ray)
+#   MODES ["open_loop feedback mpc"]
+#   DESIGN [default]          dataset design (default: the paper's 324 episodes)
+#   DATASET_ARGS [""]         extra generate_dataset arguments (--limit, --set ...)
+#   TRAIN_ARGS [models/reference.args]  gran_model train arguments
+#   EVAL_ARGS [""]            extra gran_model evaluate arguments
+#   MODEL [""]                an existing model directory: skips dataset and training
+#   TARGET_ARGS [""]          extra make_targets --suite arguments (--only, --n-particles)
+#   SUITE_ARGS [""]           extra suite arguments (--max-iterations, --steps, ...)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 set +u; . ./env.sh; set -u
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 1 + ($$ + $(date +%s)) % 101 ))}"
-OUT="${OUT:-$ROOT/runs/reproduce}"
+OUT="$(realpath -m "${OUT:-$ROOT/runs/reproduce}")"
+RESULTS="$(realpath -m "${RESULTS:-$ROOT/results}")"
+ENGINE="${ENGINE:-local}"
 WORKERS="${WORKERS:-2}"
-t0=$(date +%s)
-mkdir -p "$OUT"
-ros2 run gran_sim generate_dataset --out "$OUT/data" --design default --workers "$WORKERS"
-ros2 run gran_model train --data "$OUT/data" --out "$OUT/model" \
-  $(cat "$ROOT/models/reference.args" 2>/dev/null || true)
-ros2 run gran_model evaluate --model "$OUT/model" --data "$OUT/data" --out "$OUT/model/evaluation"
-ros2 run gran_ddp make_targets --out "$OUT/targets"
-for target in example1 example2; do
-  for mode in open_loop feedback mpc; do
-    run="$OUT/runs/$target-$mode"
-    [[ -f "$run/summary.json" ]] && continue
-    rm -rf "$run"
-    ros2 run gran_eval closed_loop --model "$OUT/model" --target "$OUT/targets/$target.npz" \
-      --mode "$mode" --out "$run"
-  done
-done
-labels=(); files=()
-for run in "$OUT"/runs/*/; do labels+=("$(basename "$run")"); files+=("$run/report/metrics.json"); done
-ros2 run gran_eval evaluate "${files[@]}" --labels "${labels[@]}" --out "$OUT/table"
-echo "reproduce finished in $(( $(date +%s) - t0 )) s; table: $OUT/table/comparison.md"
+MODES="${MODES:-open_loop feedback mpc}"
+DESIGN="${DESIGN:-default}"
+DATASET_ARGS="${DATASET_ARGS:-}"
+TRAIN_ARGS="${TRAIN_ARGS:-$(cat "$ROOT/models/reference.args" 2>/dev/null || true)}"
+EVAL_ARGS="${EVAL_ARGS:-}"
+MODEL="${MODEL:-}"
+TARGET_ARGS="${TARGET_ARGS:-}"
+SUITE_ARGS="${SUITE_ARGS:-}"
+if [[ -z "${SPLICE_README:-}" ]]; then
+  [[ "$RESULTS" == "$ROOT/results" ]] && SPLICE_README=1 || SPLICE_README=0
+fi
+mkdir -p "$OUT" "$RESULTS"
+TIMINGS="$RESULTS/timings.json"
+[[ -f "$TIMINGS" ]] || echo '{}' > "$TIMINGS"
+t_all=$(date +%s)
+
+# stage NAME CMD...: run CMD, record its wall time [s] under NAME in $TIMINGS
+stage() {
+  local name="$1"; shift
+  echo "=== reproduce: $name: $*" >&2
+  local t0; t0=$(date +%s.%N)
+  "$@"
+  python3 - "$TIMINGS" "$name" "$t0" "$(date +%s.%N)" <<'PY'
+import json, sys
+path, name, t0, t1 = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+doc = json.load(open(path))
+doc[name] = round(t1 - t0, 1)
+json.dump(doc, open(path, "w"), indent=1)
+PY
+}
+
+# word-split the *_ARGS strings on purpose
+# shellcheck disable=SC2086
+if [[ -z "$MODEL" ]]; then
+  stage dataset ros2 run gran_sim generate_dataset --out "$OUT/data" --design "$DESIGN" \
+    --workers "$WORKERS" --engine "$ENGINE" $DATASET_ARGS
+  MODEL="$OUT/model"
+  if [[ -f "$MODEL/metadata.json" ]]; then
+    echo "=== reproduce: model: kept $MODEL (delete it to train again)" >&2
+  else
+    stage train ros2 run gran_model train --data "$OUT/data" --out "$MODEL" $TRAIN_ARGS
+  fi
+  stage model_evaluation ros2 run gran_model evaluate --model "$MODEL" --data "$OUT/data" \
+    --out "$MODEL/evaluation" $EVAL_ARGS
+fi
+MODEL="$(realpath "$MODEL")"
+if [[ -f "$OUT/targets/suite.json" ]]; then
+  echo "=== reproduce: targets: kept $OUT/targets (delete it to simulate them again)" >&2
+else
+  # shellcheck disable=SC2086
+  stage targets ros2 run gran_ddp make_targets --suite --out "$OUT/targets" $TARGET_ARGS
+fi
+stage baselines ros2 run gran_eval target_baselines --targets "$OUT/targets/eval" \
+  --model "$MODEL" --out "$OUT/baselines.json"
+# a failed case is a result (recorded, shown as FAIL), not a reason to stop
+# shellcheck disable=SC2086
+stage suite bash -c 'ros2 run gran_eval suite "$@" || echo "reproduce: suite: some cases failed (see suite_results.json)" >&2' \
+  suite --model "$MODEL" --targets "$OUT/targets/eval" --modes $MODES --out "$OUT/suite" \
+  --engine "$ENGINE" --workers "$WORKERS" $SUITE_ARGS
+stage settle bash -c 'ros2 run gran_eval settle "$@" || echo "reproduce: settle: not every run was settled and verified" >&2' \
+  settle --suite "$OUT/suite"
+model_eval=()
+[[ -f "$MODEL/evaluation/evaluation.json" ]] && model_eval=(--model-eval "$MODEL/evaluation")
+ros2 run gran_eval results --suite "$OUT/suite" --baselines "$OUT/baselines.json" \
+  "${model_eval[@]}" --timings "$TIMINGS" --out "$RESULTS"
+if [[ "$SPLICE_README" == 1 ]]; then
+  python3 "$ROOT/scripts/readme_results.py" --results "$RESULTS/results.json"
+fi
+echo "reproduce finished in $(( $(date +%s) - t_all )) s; results: $RESULTS/RESULTS.md"

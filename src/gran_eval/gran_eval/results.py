@@ -355,6 +355,7 @@ def timings_table(doc: Mapping[str, Any]) -> str:
         return "(no stage timings given)"
     lines = ["| stage | wall time [s] |", "|---|---|"]
     lines += [f"| {k} | {float(v):.0f} |" for k, v in t.items()]
+    lines.append(f"| **total** | {sum(float(v) for v in t.values()):.0f} |")
     return "\n".join(lines)
 
 

@@ -1,0 +1,64 @@
+"""`make reproduce` end to end on a tiny configuration (scripts/reproduce.sh with a 4-episode
+dataset of 150 particles, a 2-epoch model, 2 suite targets, open loop and MPC): every stage
+runs and is timed, every run succeeds and re-simulates bitwise for its settled score, the
+results agree with the runs' own reports, and the README block splices and checks."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+
+import pytest
+
+from rosutil import ROOT, node_env
+
+STAGES = ("dataset", "train", "model_evaluation", "targets", "baselines", "suite", "settle")
+
+
+@pytest.mark.slow
+def test_reproduce_tiny_end_to_end(tmp_path):
+    out, results = tmp_path / "out", tmp_path / "results"
+    env = node_env(
+        OUT=str(out), RESULTS=str(results), DESIGN="small", WORKERS="2", ENGINE="local",
+        DATASET_ARGS="--limit 4 --batch-size 4 --no-progress --set scene.n_particles=150 "
+                     "--set sim.controlled_steps=24",
+        TRAIN_ARGS="--modes 4 --latent 16 --hidden 16 --mp-steps 1 --epochs 2 "
+                   "--batch-size 16 --no-progress --threads 1",
+        EVAL_ARGS="--split all", MODES="open_loop mpc", SUITE_ARGS="--max-iterations 2",
+        TARGET_ARGS="--split eval --only jab_neg example1 --n-particles 150 --batch-size 2",
+        OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    res = subprocess.run(["bash", str(ROOT / "scripts" / "reproduce.sh")], env=env,
+                         capture_output=True, text=True, timeout=1500)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    doc = json.loads((results / "results.json").read_text())
+    assert set(doc["timings"]) == set(STAGES) and all(v > 0 for v in doc["timings"].values())
+    assert doc["modes"] == ["open_loop", "mpc"]
+    assert [t["name"] for t in doc["targets"]] == ["example1", "jab_neg"]
+    suite = json.loads((out / "suite" / "suite_results.json").read_text())
+    assert suite["num_success"] == suite["num_cases"] == 4
+    for case in suite["cases"]:
+        s = case["settled"]
+        assert s["resim"]["verified"] and s["resim"]["max_dev_final"] == 0.0
+        t = next(t for t in doc["targets"] if t["name"] == case["target"].split("/")[-1][:-4])
+        row = t["modes"][case["mode"]]
+        report = json.loads((out / "suite" / "runs" / case["case"] / "report" /
+                             "metrics.json").read_text())
+        assert row["A_D_mm"] == pytest.approx(1e3 * report["A_D"]["rmse"], abs=1e-6)
+        assert row["A_D_mm"] == pytest.approx(1e3 * s["A_D_final"]["rmse"], abs=1e-6)
+        assert row["A_D_settled_mm"] == pytest.approx(1e3 * s["A_D_settled"]["rmse"], abs=1e-6)
+    base = json.loads((out / "baselines.json").read_text())
+    assert all(r["reachable"] and r["own_motion"]["max_dev"] == 0.0
+               for r in base["targets"].values())
+    assert doc["model_eval"] is not None and len(doc["criteria"]) == 13
+    md = (results / "RESULTS.md").read_text()
+    assert "| jab_neg |" in md and "## Must show (issue 12)" in md
+    assert (results / "ad_per_target.png").is_file() and (results / "settled.png").is_file()
+    readme = tmp_path / "README.md"
+    shutil.copy(ROOT / "README.md", readme)
+    splice = [str(ROOT / "scripts" / "readme_results.py"), "--results",
+              str(results / "results.json"), "--readme", str(readme)]
+    check = subprocess.run(["python3", *splice, "--check"], env=env, capture_output=True)
+    assert check.returncode == 1  # the committed README does not hold these numbers
+    subprocess.run(["python3", *splice], env=env, check=True, capture_output=True)
+    assert subprocess.run(["python3", *splice, "--check"], env=env).returncode == 0
+    assert "| jab_neg |" in readme.read_text()
