@@ -24,6 +24,7 @@ setup(
             "plan = gran_ddp.plan_cli:main",
             "make_targets = gran_ddp.targets_cli:main",
             "ddp_node = gran_ddp.ddp_node:main",
+            "onpolicy = gran_ddp.onpolicy_cli:main",
         ],
     },
 )

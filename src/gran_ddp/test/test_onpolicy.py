@@ -200,3 +200,31 @@ def test_execution_is_deterministic_and_refuses_a_wrong_config(setup, tmp_path):
     with pytest.raises(OnPolicyError, match="does not reproduce its initial frames"):
         execute_plan(dataclasses.replace(task, target_file=str(tmp_path / "tune_tiny.npz"),
                                          episode_dir=str(tmp_path / "c")))
+
+
+def test_fine_tuning_keeps_the_basis_and_refuses_another_architecture(setup, tmp_path):
+    """train(init_model=...) starts from the model: epoch 0 of the log is the model itself
+    (same validation rollout error as a fresh evaluation of it), the PCA basis is not
+    refitted, and a config that gives another GNN is refused naming the field."""
+    import dataclasses
+
+    from gran_model.data import load_dataset
+    from gran_model.model_io import load_model
+    from gran_model.training import TrainConfig, train
+
+    root = setup
+    m0 = load_model(root / "model")
+    tcfg = TrainConfig.from_dict(m0.metadata["training"]["config"])
+    episodes, _ = load_dataset(root / "data")
+    res = train(episodes, dataclasses.replace(tcfg, epochs=1), tmp_path / "ft",
+                progress=False, init_model=m0)
+    scratch = train(episodes, dataclasses.replace(tcfg, epochs=1, seed=1), tmp_path / "s",
+                    progress=False)
+    assert res.log[0]["val_rollout_rmse"] == pytest.approx(
+        m0.metadata["training"]["best_val_rollout_rmse"], rel=1e-6)
+    assert scratch.log[0]["val_rollout_rmse"] != pytest.approx(res.log[0]["val_rollout_rmse"])
+    np.testing.assert_array_equal(res.model.pca.W, m0.pca.W)
+    assert load_model(tmp_path / "ft").metadata["training"]["init_model"] == m0.model_id
+    with pytest.raises(ValueError, match=r"differs from the training config in \['latent'\]"):
+        train(episodes, dataclasses.replace(tcfg, epochs=1, latent=32), tmp_path / "bad",
+              progress=False, init_model=m0)
