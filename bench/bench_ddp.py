@@ -13,8 +13,9 @@ One run measures, on the same machine and in the same process (CPU; no GPU is as
 3. the same new plan while a CPU-bound co-process that this script starts itself runs
    (``--coprocess N`` busy processes), and the slowdown against the run without it;
 4. with ``--closed-loop`` (and gran_sim importable): a closed-loop episode, the simulator
-   in this process driven by ClosedLoopController in MPC mode (one RTI tick per step),
-   against the simulator's own episode with the same commands (target ratio <= 2).
+   in this process driven by ClosedLoopController in MPC mode (one RTI tick per step): the
+   episode's wall time against the time of its own simulator steps (target ratio <= 2; the
+   replay of the same commands on the simulator alone is printed beside).
 
 Targets (issue 10): plan <= 1 s, MPC step <= 50 ms, slowdown under load <= 3x, closed-loop
 episode <= 2x the simulator's. ``--json`` writes every number; ``--markdown`` appends table
@@ -179,11 +180,15 @@ def _closed_loop(model, args) -> dict:
     res, _, _ = plan(model, target, cfg, x0=x0)
     ctrl.install(res, start_step=C, target=target)
     applied = []
+    in_sim = 0.0
     t0 = time.perf_counter()
     for step in range(C, C + res.horizon):
         cmd = ctrl.command(step)
         applied.append(float(cmd.u[0]))
-        ctrl.add_state(step + 1, *observe(sim.step(float(cmd.u[0]))))
+        ts = time.perf_counter()
+        frame = sim.step(float(cmd.u[0]))
+        in_sim += time.perf_counter() - ts
+        ctrl.add_state(step + 1, *observe(frame))
     loop_s = time.perf_counter() - t0
     sim.reset(0)
     for _ in range(C + 1):
@@ -193,8 +198,11 @@ def _closed_loop(model, args) -> dict:
         sim.step(u)
     sim_s = time.perf_counter() - t0
     ticks = [r.seconds for r in ctrl.replans]
-    return {"closed_loop_s": loop_s, "closed_loop_sim_s": sim_s,
-            "closed_loop_ratio": loop_s / sim_s, "closed_loop_steps": len(applied),
+    # ratio within the same time window (the load of a shared machine drifts): the loop
+    # against its own simulator steps; the replay of the same commands is printed beside
+    return {"closed_loop_s": loop_s, "closed_loop_sim_s": in_sim,
+            "closed_loop_replay_sim_s": sim_s,
+            "closed_loop_ratio": loop_s / in_sim, "closed_loop_steps": len(applied),
             "closed_loop_tick_ms": 1e3 * statistics.mean(ticks) if ticks else 0.0,
             "closed_loop_target": args.target}
 
@@ -313,7 +321,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{'closed-loop MPC episode vs sim [s]':34s} {out['closed_loop_sim_s']:10.3f} "
               f"{out['closed_loop_s']:10.3f} {out['closed_loop_ratio']:7.2f}x  <= 2x "
               f"({'met' if out['closed_loop_ratio'] <= 2 else 'NOT met'}; mean tick "
-              f"{out['closed_loop_tick_ms']:.1f} ms)")
+              f"{out['closed_loop_tick_ms']:.1f} ms; simulator alone, replayed: "
+              f"{out['closed_loop_replay_sim_s']:.3f} s)")
     for name in variants:
         print(f"timings {name}: {out[f'plan_timings_{name}']}")
     print(f"RTI tick (mean) [s]: {out['mpc_tick_timings_new']}")

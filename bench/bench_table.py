@@ -92,7 +92,11 @@ def table(model: dict, ddp: dict) -> str:
                           "slowdown <= 3x", ddp["coprocess_slowdown"] <= 3.0,
                           ratio=ddp["coprocess_slowdown"]))
     if "closed_loop_ratio" in ddp:
-        lines.append(_row("closed-loop MPC episode: simulator alone / with RTI every step [s]",
+        what = ("closed-loop MPC episode: its simulator steps / the whole episode with an "
+                "RTI tick every step [s]" if "closed_loop_replay_sim_s" in ddp else
+                "closed-loop MPC episode: the simulator alone (replay) / with an RTI tick "
+                "every step [s]")
+        lines.append(_row(what,
                           ddp["closed_loop_sim_s"], ddp["closed_loop_s"], "<= 2x",
                           ddp["closed_loop_ratio"] <= 2.0, ratio=ddp["closed_loop_ratio"]))
     return "\n".join(lines) + "\n"
