@@ -447,6 +447,9 @@ def plan_target(model: Any, target: Target, path: Path, ocfg: OnPolicyConfig
                "wall_s": wall, "model_id": model.model_id,
                "planned_final_box_speed": float(abs(L.box_velocity(result.X[-1],
                                                                      system.dt)[0])),
+               "planned_box_x_range": [float(v) for v in (L.box_position(result.X)[:, 0].min(),
+                                                          L.box_position(result.X)[:, 0].max())],
+               "constraint_violation": float(getattr(result, "violation", 0.0)),
                "sign_convention": "u_k = u_bar_k + K_k (X_k - X_bar_k)"}
     arrays = {"U": np.asarray(result.U), "X": np.asarray(result.X),
               "K": np.asarray(result.K), "X_goal": np.asarray(X_goal),
