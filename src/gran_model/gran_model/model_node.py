@@ -37,11 +37,11 @@ SPECS = [
 
 @quiet_interrupt("model_node")
 def main(args: list[str] | None = None) -> int:
-    from gran_common.threads import apply_thread_policy
-    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     if wants_help(args):
         print(help_text("gran_model model_node", __doc__.strip().splitlines()[0], SPECS))
         return 0
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     from gran_msgs.msg import BoxCommand, BoxState, SubspaceState
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2

@@ -87,11 +87,11 @@ def load_accels(path: str, settle_frames: int) -> dict[int, float]:
 
 @quiet_interrupt("sim_node")
 def main(args: list[str] | None = None) -> int:
-    from gran_common.threads import apply_thread_policy
-    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     if wants_help(args):
         print(help_text("gran_sim sim_node", __doc__.strip().splitlines()[0], SPECS))
         return 0
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     from gran_msgs.msg import BoxCommand, BoxState, EpisodeInfo
     from gran_msgs.srv import ResetSim
     from rclpy.node import Node
