@@ -4,8 +4,9 @@ Parallel closed-loop runs on one host (a target suite on a process pool or on th
 of one node) must not see each other's topics. Each run takes a lease: an exclusive
 `flock` on LOCK_DIR/<id>.lock for an id in 1..101 (the ids whose DDS ports stay below the
 Linux ephemeral range). The kernel drops the lock when the holder exits, killed or not, so a
-crashed run never leaks its id. Together with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (DDS
-discovery on loopback only) runs on different hosts never meet either.
+crashed run never leaks its id. Together with the project's loopback-only DDS settings
+(gran_common.dds: the Fast DDS loopback profile, discovery on 127.0.0.1 only) runs on
+different hosts never meet either.
 """
 from __future__ import annotations
 
@@ -57,10 +58,12 @@ class DomainLease:
                                f"fewer at once")
 
     def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
-        """`base` (default os.environ) with this lease's domain id and loopback discovery."""
-        env = dict(os.environ if base is None else base)
+        """`base` (default os.environ) with this lease's domain id and the project's
+        loopback-only DDS settings (gran_common.dds.dds_env)."""
+        from gran_common.dds import dds_env
+
+        env = dds_env(os.environ if base is None else base)
         env["ROS_DOMAIN_ID"] = str(self.domain_id)
-        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         return env
 
     def close(self) -> None:
