@@ -38,7 +38,9 @@ def test_leases_are_unique_and_come_back(tmp_path):
     assert again.domain_id == held[0].domain_id  # the only free id
     env = again.env({"ROS_DOMAIN_ID": "3"})
     assert env["ROS_DOMAIN_ID"] == str(again.domain_id)
-    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    # the project's loopback-only DDS settings (gran_common.dds): the loopback profile
+    assert env["FASTDDS_DEFAULT_PROFILES_FILE"].endswith("fastdds_loopback.xml")
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
     for lease in [*held, last, again]:
         lease.close()
 
