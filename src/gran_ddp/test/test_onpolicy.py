@@ -194,6 +194,21 @@ def test_execution_is_deterministic_and_refuses_a_wrong_config(setup, tmp_path):
     first = execute_plan(task)
     second = execute_plan(dataclasses.replace(task, episode_dir=str(tmp_path / "b")))
     assert first == {**second, "episode_id": first["episode_id"]}
+    # each command is clip(U_i + K_i (X - X_bar_i)) on the projected simulator state
+    from gran_common.bagio import read_episode
+    from gran_model.stacked_state import StackedLayout, box_coordinate
+
+    ep = read_episode(tmp_path / "a")
+    C, dt = model.history, ep.info["frame_dt"]
+    L = StackedLayout(model.pca.num_modes, C)
+    z, p = model.pca.project(ep.positions), box_coordinate(ep.box_pos, ep.box_vel, dt)
+    with np.load(out) as f:
+        U, X_bar, K = f["U"][:, 0], f["X"], f["K"][:, 0]
+        assert "K_uprev" not in f  # no control-change penalty: no previous-control term
+    want = [np.clip(U[i] + K[i] @ (L.stack(z[s - C: s + 1], p[s - C: s + 1]) - X_bar[i]),
+                    -8.0, 8.0) for i, s in enumerate(range(C, C + len(U)))]
+    np.testing.assert_allclose(ep.accel[C:], want, rtol=1e-9, atol=1e-9)
+    assert np.any(np.abs(ep.accel[C:] - np.clip(U, -8, 8)) > 1e-6)  # the gains act
     t = load_target(tgt)
     t.meta["seed"] = 999
     t.save(tmp_path / "tune_tiny.npz")
