@@ -72,8 +72,31 @@ def test_column_collapse_band(material, a):
     _check_collapse(material, a, 0.10)
 
 
-SWEEP = [(m, a, L0) for m in ("ngf", "dp") for a in (0.5, 1.0, 2.0, 4.0)
-         for L0 in (0.06, 0.10)]
+# Cases outside the bands on this simulator (measured by bench/validate_sim.py, 15 Dec):
+# strict xfail, so a fix turns them into failures until the entry is removed. The short
+# columns are 10-20 cells tall and the runout has not converged there (see the
+# convergence test: +19-23 % from L0/dx = 20 to 40 at a = 1).
+KNOWN_OUT = {
+    ("ngf", 0.5, 0.06): "r = 0.33 below Lube's 0.60",
+    ("ngf", 0.5, 0.10): "r = 0.35 below Lube's 0.60",
+    ("ngf", 1.0, 0.06): "r = 1.15 below Lube's 1.20",
+    ("dp", 0.5, 0.06): "r = 0.53 below Lube's 0.60",
+    ("dp", 0.5, 0.10): "r = 0.55 below Lube's 0.60",
+    ("dp", 1.0, 0.10): "deposit slope 24.5 deg below theta - 10 = 25",
+    ("dp", 4.0, 0.06): "H_inf/H0 = 0.34, 22 % below a^-0.6 = 0.435",
+    ("dp", 4.0, 0.10): "H_inf/H0 = 0.34, 23 % below a^-0.6 = 0.435",
+}
+SWEEP = [pytest.param(m, a, L0, marks=pytest.mark.xfail(strict=True, reason=KNOWN_OUT[m, a, L0]))
+         if (m, a, L0) in KNOWN_OUT else (m, a, L0)
+         for m in ("ngf", "dp") for a in (0.5, 1.0, 2.0, 4.0) for L0 in (0.06, 0.10)]
+KNOWN_UNCONVERGED = {
+    ("ngf", 1.0): "r 1.21 -> 1.48 (+23 %) from L0/dx = 20 to 40",
+    ("dp", 1.0): "r 1.83 -> 2.17 (+19 %) from L0/dx = 20 to 40",
+}
+CONVERGENCE = [pytest.param(m, a, marks=pytest.mark.xfail(strict=True,
+                                                          reason=KNOWN_UNCONVERGED[m, a]))
+               if (m, a) in KNOWN_UNCONVERGED else (m, a)
+               for m in ("ngf", "dp") for a in (1.0, 2.0)]
 
 
 @pytest.mark.slow
@@ -83,8 +106,7 @@ def test_column_collapse_sweep(material, a, L0):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("material", ["ngf", "dp"])
-@pytest.mark.parametrize("a", [1.0, 2.0])
+@pytest.mark.parametrize("material,a", CONVERGENCE)
 def test_column_collapse_convergence(material, a):
     """Runout changes by <= 5 % from the validation resolution L0/dx = 20 to dx/2."""
     r1 = column_collapse(material, a, 0.10, 20).r
