@@ -16,8 +16,8 @@ Also from the bag, over frames 0..T: final box speed |v_T| [m/s], box x range an
 |x - centre| [m] (centre of the workspace [0.2, 0.8] m), and the largest applied |u| [m/s^2].
 
 Output: <run>/report/settled.json (``FORMAT``). ``--suite OUT`` scores every successful case
-of OUT/suite_results.json (kept when its settled.json is newer than the bag) and adds each
-document to its case row as "settled".
+of OUT/suite_results.json (a settled.json newer than the bag, made with the same hold, u_max
+and tolerance, is kept) and adds each document to its case row as "settled".
 
   ros2 run gran_eval settle --run runs/suite/runs/example1__mpc
   ros2 run gran_eval settle --suite runs/suite
@@ -211,8 +211,11 @@ def settle_suite(suite_dir: str | Path, hold_frames: int = HOLD_FRAMES, u_max: f
             continue
         run_dir = Path(row["run_dir"])
         try:
-            if _fresh(run_dir) and hold_frames == HOLD_FRAMES:
-                row["settled"] = json.loads((run_dir / "report" / SETTLED_FILE).read_text())
+            cached = (json.loads((run_dir / "report" / SETTLED_FILE).read_text())
+                      if _fresh(run_dir) else {})
+            if (cached.get("hold_frames") == hold_frames and cached.get("u_max") == u_max
+                    and cached.get("resim", {}).get("tolerance") == tolerance):
+                row["settled"] = cached
             else:
                 row["settled"] = settle_run(run_dir, row.get("target"), hold_frames, u_max,
                                             tolerance)

@@ -159,3 +159,33 @@ def test_settle_run_writes_settled_json(run_bag, tmp_path):
     assert saved["A_D_settled"] == doc["A_D_settled"] and saved["target"] == str(tf)
     with pytest.raises(SettleError, match="no bag"):
         settle_run(tmp_path)
+
+
+def test_settle_suite_fills_rows_and_reuses_fresh_results(run_bag, tmp_path):
+    from gran_ddp.targets import Target
+    from gran_eval.settle import settle_suite
+
+    run, acc, ep = run_bag
+    tf = Target("A", ep.positions[-1]).save(tmp_path / "A.npz")
+    (run / "summary.json").write_text(json.dumps({"target": str(tf), "success": True}))
+    rows = [{"case": "a__open_loop", "target": str(tf), "mode": "open_loop", "success": True,
+             "run_dir": str(run)},
+            {"case": "b__mpc", "target": str(tf), "mode": "mpc", "success": False,
+             "run_dir": str(tmp_path / "nothing")},
+            {"case": "c__mpc", "target": str(tf), "mode": "mpc", "success": True,
+             "run_dir": str(tmp_path / "nothing")}]
+    suite = tmp_path / "suite"
+    suite.mkdir()
+    (suite / "suite_results.json").write_text(json.dumps({"cases": rows}))
+    doc = settle_suite(suite, hold_frames=2, log=lambda *_: None)
+    a, b, c = doc["cases"]
+    assert a["settled"]["hold_frames"] == 2 and a["settled"]["resim"]["verified"]
+    assert "settled" not in b and "settle_error" not in b  # failed runs are not settled
+    assert "no bag" in c["settle_error"]
+    assert json.loads((suite / "suite_results.json").read_text())["cases"][0] == a
+    out = run / "report" / "settled.json"
+    stamp = out.stat().st_mtime_ns
+    settle_suite(suite, hold_frames=2, log=lambda *_: None)
+    assert out.stat().st_mtime_ns == stamp  # fresh and made with the same hold: kept
+    again = settle_suite(suite, hold_frames=4, log=lambda *_: None)
+    assert again["cases"][0]["settled"]["hold_frames"] == 4 and out.stat().st_mtime_ns > stamp
