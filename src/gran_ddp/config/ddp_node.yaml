@@ -7,7 +7,7 @@ ddp_node:
     horizon: 90            # N
     max_iterations: 20     # iLQR cap of a full plan (over all AL outer iterations)
     mpc_iterations: 5      # iLQR cap of one MPC re-plan
-    replan_interval: 10    # MPC re-plan period [steps]
+    replan_interval: 1     # MPC: a real-time iteration every this many steps
     u_max: 8.0             # [m/s^2] control bound
     state_timeout: 3.0     # [s] then the safe command is sent
     brake_time: 0.25       # [s] safe command a = -v / brake_time

@@ -5,7 +5,8 @@ toward a preset or file target (feedback: the cost of every iteration), publish 
 /gran/plan (latched), and execute it. Execution: on every /gran/subspace_state of a planned
 step k, stack frames k-C..k and publish /gran/box_command with
 u_k = u_bar_k + K_k (X_k - X_bar_k) (feedback, default), u_bar_k (open_loop), or the same on a
-plan re-optimised every `replan_interval` steps (mpc); clipped to +-u_max. If the state of
+plan re-optimised every `replan_interval` steps (mpc; default every step, one real-time
+iteration of gran_ddp.rti); clipped to +-u_max. If the state of
 the next step is missing for `state_timeout` seconds, the safe (braking) command is sent and
 a warning logged; the safe command brakes from the newest known box velocity.
 
@@ -45,7 +46,8 @@ SPECS = [
               "iLQR iteration cap of a full plan (all outer iterations of the constrained task)",
               0, 10_000),
     ParamSpec("mpc_iterations", 5, "iteration cap of one MPC re-plan", 0, 1000),
-    ParamSpec("replan_interval", 10, "MPC: re-plan every this many steps", 1, 10_000),
+    ParamSpec("replan_interval", 1, "MPC: one real-time iteration (gran_ddp.rti) every this "
+              "many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
@@ -59,6 +61,8 @@ def main(args: list[str] | None = None) -> int:
     if wants_help(args):
         print(help_text("gran_ddp ddp_node", __doc__.strip().splitlines()[0], SPECS))
         return 0
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
     from gran_msgs.action import PlanToTarget
     from gran_msgs.msg import BoxCommand, Plan, SubspaceState
     from rclpy.action import ActionServer, CancelResponse, GoalResponse
