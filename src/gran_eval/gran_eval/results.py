@@ -268,7 +268,8 @@ def criteria(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
         not n_missing and bool(rows) and umax <= lim["u_max"] + U_SLACK,
         f"max {fmt(umax, ' m/s^2', 3)}")
     own = [t["own_motion_max_dev_mm"] for t in doc["targets"]]
-    add(f"every target's own motion re-simulated lands within {OWN_MOTION_MM:g} mm",
+    add(f"every target's own motion re-simulated lands within {OWN_MOTION_MM:g} mm (largest "
+        "particle deviation)",
         bool(own) and all(v is not None and v <= OWN_MOTION_MM for v in own),
         "max " + fmt(max((v for v in own if v is not None), default=None), " mm", 4))
     add("re-simulated terminal cloud equals the bag's in every run (settled score valid)",
