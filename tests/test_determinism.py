@@ -1,0 +1,66 @@
+"""The lock-step closed loop does not depend on timing: the same target, model and mode give
+bitwise-identical commands and terminal cloud whether or not the machine is busy.
+
+One MPC run (a real-time iteration every step) alone and one beside two CPU-bound
+co-processes (on the 2-core machines of this project: a load of 2 on top of the run); the
+bags' /gran/box_command accelerations and the simulator's last cloud must be equal bit for
+bit. (The simulator waits for each step's command in lock-step; the MPC tick runs inside the
+planner's state callback; only a planner slower than the simulator's command timeout could
+change a command, which is reported as a safe hold.)
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gran_common import topics
+from gran_common.bagio import cloud_positions, read_messages
+from rosutil import ROOT, node_env
+
+MODEL = ROOT / "models" / "reference"
+STEPS = 30
+pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
+                                reason="reference model missing")
+
+BUSY = "import time\nt = time.time()\nwhile time.time() - t < 900:\n    pass\n"
+
+
+def _run(out: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    res = subprocess.run(["ros2", "run", "gran_eval", "closed_loop", "--model", str(MODEL),
+                          "--target", "example2", "--mode", "mpc", "--steps", str(STEPS),
+                          "--max-iterations", "4", "--no-evaluate", "--out", str(out)],
+                         capture_output=True, text=True, env=node_env(), timeout=900)
+    assert res.returncode == 0, f"{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    summary = json.loads((out / "summary.json").read_text())
+    cmds, last_cloud = [], None
+    for topic, _, _, msg in read_messages(out / "bag"):
+        if topic == topics.BOX_COMMAND:
+            cmds.append((msg.step, msg.accel_x))
+        elif topic == topics.CLOUD:
+            last_cloud = cloud_positions(msg)
+    cmds.sort()
+    return np.array(cmds), np.asarray(last_cloud), summary
+
+
+def test_same_commands_alone_and_beside_busy_processes(tmp_path):
+    quiet = _run(tmp_path / "quiet")
+    busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)]
+    try:
+        loaded = _run(tmp_path / "loaded")
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
+    assert quiet[0].shape == (STEPS, 2), quiet[0].shape
+    assert np.array_equal(quiet[0][:, 0], loaded[0][:, 0])
+    diff = np.flatnonzero(quiet[0][:, 1] != loaded[0][:, 1])
+    assert diff.size == 0, (
+        f"commands differ from step {int(quiet[0][diff[0], 0])} on "
+        f"({diff.size} of {STEPS}); safe holds: {quiet[2].get('safe_holds')} / "
+        f"{loaded[2].get('safe_holds')}")
+    assert np.array_equal(quiet[1], loaded[1]), "terminal clouds differ"
