@@ -75,7 +75,7 @@ def test_column_collapse_band(material, a):
 # Cases outside the bands on this simulator (measured by bench/validate_sim.py, 15 Dec):
 # strict xfail, so a fix turns them into failures until the entry is removed. The short
 # columns are 10-20 cells tall and the runout has not converged there (see the
-# convergence test: +19-23 % from L0/dx = 20 to 40 at a = 1).
+# convergence test: +18-22 % from L0/dx = 20 to 40 at a = 1).
 KNOWN_OUT = {
     ("ngf", 0.5, 0.06): "r = 0.33 below Lube's 0.60",
     ("ngf", 0.5, 0.10): "r = 0.35 below Lube's 0.60",
@@ -90,8 +90,8 @@ SWEEP = [pytest.param(m, a, L0, marks=pytest.mark.xfail(strict=True, reason=KNOW
          if (m, a, L0) in KNOWN_OUT else (m, a, L0)
          for m in ("ngf", "dp") for a in (0.5, 1.0, 2.0, 4.0) for L0 in (0.06, 0.10)]
 KNOWN_UNCONVERGED = {
-    ("ngf", 1.0): "r 1.21 -> 1.48 (+23 %) from L0/dx = 20 to 40",
-    ("dp", 1.0): "r 1.83 -> 2.17 (+19 %) from L0/dx = 20 to 40",
+    ("ngf", 1.0): "r 1.21 -> 1.48 (+22 %) from L0/dx = 20 to 40",
+    ("dp", 1.0): "r 1.83 -> 2.16 (+18 %) from L0/dx = 20 to 40",
 }
 CONVERGENCE = [pytest.param(m, a, marks=pytest.mark.xfail(strict=True,
                                                           reason=KNOWN_UNCONVERGED[m, a]))
