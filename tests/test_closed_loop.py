@@ -15,10 +15,12 @@ from rosutil import ROOT, node_env
 
 MODEL = ROOT / "models" / "reference"
 STEPS = 90
-# Example 2 (mild slope): with the reference model feedback ends at 7.96e-3 m from the
-# target against 10.47e-3 m open loop. On example 1 it does not (9.10 against 6.96, README
-# "Closed loop"), so this end-to-end comparison is made on example 2.
-TARGET = "example2"
+# Example 1 (steep slope): with the reference model feedback on the projected simulator state
+# ends at 5.36e-3 m from the target against 15.14e-3 m open loop (`make reproduce`, results/).
+# On example 2 it does not (11.49 against 8.07: the learned Jacobians steer toward the model's
+# nominal, not the plant's best shape; README results), so the end-to-end comparison of the
+# modes is made on example 1, where a broken gain (sign, layout, clipping) loses the 3x.
+TARGET = "example1"
 pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
                                 reason="reference model missing")
 

@@ -436,7 +436,7 @@ def test_ctrl_c_during_start_up_ends_without_a_traceback(tmp_path):
         args = ["--ros-args"] + [x for p in params for x in ("-p", p)]
         proc = RosRun(pkg, exe, *args, log_dir=tmp_path)
         time.sleep(float(rng.uniform(1.5, 3.0)))
-        rc = proc.stop(signal.SIGINT, timeout=30)
+        rc = proc.stop(signal.SIGINT, timeout=90)  # generous: a loaded 2-core machine
         log = proc.log()
         assert "Traceback" not in log, (exe, log[-2000:])
         assert rc in (0, 130, -signal.SIGINT), (exe, rc, log[-2000:])

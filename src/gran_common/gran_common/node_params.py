@@ -105,6 +105,14 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
     except errors as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
+    except Exception as err:
+        # a Ctrl-C / SIGTERM that shut the context down while the node was still starting
+        # (e.g. publishing its first frame): rcl raises "context is invalid" there; that is
+        # the same interrupt, not a crash. Anything else is a real error and propagates.
+        if rclpy.ok() or "context" not in str(err):
+            raise
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
     finally:
         if node is not None:
             node.destroy_node()

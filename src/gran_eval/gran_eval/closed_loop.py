@@ -21,6 +21,7 @@ import argparse
 import ctypes
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -131,6 +132,26 @@ def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
 
+_MATCHED = re.compile(r"record: (?:un)?matched (\S+): (\d+) publisher")
+
+
+def recorded_publishers() -> dict[str, int]:
+    """Publishers the recorder must have matched before an episode starts: topic -> count."""
+    from gran_common import topics
+    return {topics.CLOUD: 1, topics.BOX_STATE: 1, topics.SUBSPACE_STATE: 1,
+            topics.SUBSPACE_PREDICTION: 1, topics.BOX_COMMAND: 2}
+
+
+def recorder_ready(log_text: str, expected: dict[str, int] | None = None) -> bool:
+    """True once the recorder's log (its `record: matched TOPIC: K publisher(s)` lines) shows
+    at least the expected publisher count on every topic (the latest line per topic)."""
+    counts: dict[str, int] = {}
+    for topic, k in _MATCHED.findall(log_text):
+        counts[topic] = int(k)
+    want = recorded_publishers() if expected is None else expected
+    return all(counts.get(t, 0) >= n for t, n in want.items())
+
+
 @quiet_interrupt("closed_loop")
 def main(argv: list[str] | None = None) -> int:
     from gran_common.threads import apply_thread_policy
@@ -203,7 +224,13 @@ def main(argv: list[str] | None = None) -> int:
     except (RunFailed, TimeoutError, OSError) as err:
         summary["failure"] = str(err)
     except Exception as err:  # noqa: BLE001 - reported in summary.json, not as a traceback
-        summary["failure"] = f"{type(err).__name__}: {err}"
+        if type(err).__name__ == "ExternalShutdownException":
+            # rclpy's own SIGINT handler shut the context down while spinning (it races
+            # with ours under load): the same Ctrl-C
+            summary["failure"] = "interrupted (SIGINT: rclpy shutdown)"
+            rc = 130
+        else:
+            summary["failure"] = f"{type(err).__name__}: {err}"
     finally:
         # a second Ctrl-C / SIGTERM must not cut the clean-up short (orphans, open bag)
         old = signal.signal(signal.SIGINT, signal.SIG_IGN), \
@@ -327,13 +354,13 @@ def _drive(args, procs, summary, t_start) -> int:
                            "final_cost": result.plan.final_cost,
                            "initial_cost": result.plan.cost_per_iteration[0],
                            "termination": result.plan.termination}
-        # The recorder must have matched every volatile topic before the first frame, or the
-        # first messages could be lost (DDS matching is asynchronous on the two sides).
-        volatile = (topics.CLOUD, topics.BOX_STATE, topics.SUBSPACE_STATE,
-                    topics.SUBSPACE_PREDICTION, topics.BOX_COMMAND)
+        # The recorder must have matched every publisher of every volatile topic before the
+        # first frame, or the first messages could be lost (DDS matching is asynchronous on
+        # the two sides). /gran/box_command has two: the planner's and the simulator's echo
+        # publisher (free_run); matching only one of them lost the first command under load.
         rec_log = procs["record"].log_path
-        spin_until(lambda: all(f"matched {t}" in rec_log.read_text() for t in volatile),
-                   "waiting for the recorder to match every topic", 60)
+        spin_until(lambda: recorder_ready(rec_log.read_text()),
+                   "waiting for the recorder to match every publisher", 60)
         fut = reset.call_async(ResetSim.Request(start=True))
         spin_until(fut.done, "resetting the simulator", 60)
         if not fut.result().success:
