@@ -407,8 +407,9 @@ def readme_block(doc: Mapping[str, Any] | None) -> str:
         body = ("No results yet: `make reproduce` writes results/results.json, then "
                 "`python scripts/readme_results.py` fills this block.")
     else:
-        total = sum(float(v) for v in (doc.get("timings") or {}).values())
-        wall = f" `make reproduce` took {total:.0f} s in all." if total else ""
+        t = doc.get("timings") or {}
+        wall = (" Stage wall times [s]: " + ", ".join(f"{k} {float(v):.0f}" for k, v in t.items())
+                + "." if t else "")
         body = "\n".join([
             f"Generated from results/results.json (model `{Path(str(doc.get('model'))).name}`"
             f", best mode {doc['best_mode']}; RMSE in mm, details in results/RESULTS.md)."
