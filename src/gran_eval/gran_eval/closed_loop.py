@@ -117,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-timeout", type=float, default=10.0,
                    help="[s] simulator wait for a command before its safe hold (longer than "
                    "the planner's own state_timeout of 3 s)")
+    p.add_argument("--drain-time", type=float, default=4.0,
+                   help="[s] wait after the last frame before the recorder is stopped")
     p.add_argument("--no-evaluate", action="store_true")
     p.add_argument("--kill-planner-at", type=int, default=-1,
                    help="fault injection: SIGKILL the planner when this step is reached")
@@ -382,7 +384,9 @@ def _drive(args, procs, summary, t_start) -> int:
             if max(states) >= last:
                 break
         ep.close()
-        _pause(node, 1.0)  # let the last messages reach the recorder
+        # let the last messages reach the recorder: under load (two CPU-bound processes on 2
+        # cores) 1 s lost the last cloud now and then ("the bag holds 35 of 36 frames")
+        _pause(node, args.drain_time)
         for name in ("record", "sim"):
             if not procs[name].alive():
                 raise RunFailed(f"{name} exited (code {procs[name].proc.returncode}) during "
