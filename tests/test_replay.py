@@ -45,6 +45,7 @@ def test_replay_simulator_bag_through_model_node(tmp_path):
         _wait_for(rec.log_path, f"matched {topics.CLOUD}", rec)
         rc = sim.proc.wait(180)
         assert rc == 0, sim.log()
+        time.sleep(3.0)  # let the last frames reach the recorder (it lags under load)
     finally:
         rec.stop()
     frames = 6 + STEPS
