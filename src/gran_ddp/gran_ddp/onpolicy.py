@@ -42,7 +42,6 @@ the simulator and the training are deterministic (training seed = ``seed + k``).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -54,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from gran_ddp.targets import PRESETS, Target, TargetError, load_target
+from gran_model.data import file_sha256
 
 __all__ = [
     "MODES",
@@ -126,14 +126,6 @@ class OnPolicyConfig:
 
 
 # ---------------------------------------------------------------------------- targets
-def _sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _expand(items: Sequence[str | Path]) -> list[Path]:
     """Directories -> their *.npz (a suite root -> its tuning/ folder); files stay."""
     out: list[Path] = []
@@ -399,7 +391,7 @@ def _write_dataset_manifest(out: Path, base_entries: list[dict], base_manifest: 
                 "frame_dt": base_manifest.get("frame_dt"),
                 "settle_frames": base_manifest.get("settle_frames"),
                 "base": {"directory": str(data.resolve()),
-                         "manifest_sha256": _sha256(data / "manifest.json"),
+                         "manifest_sha256": file_sha256(data / "manifest.json"),
                          "design": base_manifest.get("design"),
                          "num_episodes": len(base_entries)},
                 "num_onpolicy": len(collected), "episodes": entries}
@@ -568,8 +560,9 @@ def run_onpolicy(model_dir: str | Path, data: str | Path, targets: Sequence[str 
     model0 = load_model(model_dir)
     tcfg0 = _train_config(model0)
     run = {"model_dir": str(model_dir.resolve()), "model_id": model0.model_id,
-           "data": str(data.resolve()), "data_manifest_sha256": _sha256(data / "manifest.json"),
-           "targets": [{"name": t.name, "file": str(p.resolve()), "sha256": _sha256(p),
+           "data": str(data.resolve()),
+           "data_manifest_sha256": file_sha256(data / "manifest.json"),
+           "targets": [{"name": t.name, "file": str(p.resolve()), "sha256": file_sha256(p),
                         "split": t.meta.get("split"), "seed": t.meta.get("seed")}
                        for p, t in pairs],
            "settings": ocfg.settings(), "rounds": ocfg.rounds, "command": command}
@@ -608,8 +601,8 @@ def run_onpolicy(model_dir: str | Path, data: str | Path, targets: Sequence[str 
                             str(out / "data" / "episodes" / eid), str(p.resolve()),
                             str(pf.resolve()), mode, model.pca, model.history, ocfg.u_max,
                             {"round": k, "model_id": model.model_id,
-                             "target_file": str(p.resolve()), "target_sha256": _sha256(p),
-                             "plan_file": str(pf.resolve()), "plan_sha256": _sha256(pf),
+                             "target_file": str(p.resolve()), "target_sha256": file_sha256(p),
+                             "plan_file": str(pf.resolve()), "plan_sha256": file_sha256(pf),
                              "plan_iterations": plans[t.name]["iterations"],
                              "plan_cost": plans[t.name]["cost"]}, ocfg.threads))
                 say(f"round {k}: {len(tasks)} executions on the {eng.name} engine")
@@ -625,7 +618,7 @@ def run_onpolicy(model_dir: str | Path, data: str | Path, targets: Sequence[str 
                        "plans": list(plans.values()), "executions": execs,
                        "summary": _summarise(execs, ocfg.modes),
                        "dataset": {"base": len(base_entries), "onpolicy": len(collected),
-                                   "manifest_sha256": _sha256(manifest)},
+                                   "manifest_sha256": file_sha256(manifest)},
                        "seconds": {"plan": t_plan, "execute": t_exec}}
                 _atomic_json(rdir / "collect.json", row)
                 _write_report(out)
