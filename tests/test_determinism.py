@@ -61,6 +61,6 @@ def test_same_commands_alone_and_beside_busy_processes(tmp_path):
     diff = np.flatnonzero(quiet[0][:, 1] != loaded[0][:, 1])
     assert diff.size == 0, (
         f"commands differ from step {int(quiet[0][diff[0], 0])} on "
-        f"({diff.size} of {STEPS}); safe holds: {quiet[2].get('safe_holds')} / "
-        f"{loaded[2].get('safe_holds')}")
+        f"({diff.size} of {STEPS}); safe commands: {quiet[2].get('safe_commands')} / "
+        f"{loaded[2].get('safe_commands')}")
     assert np.array_equal(quiet[1], loaded[1]), "terminal clouds differ"

@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-timeout", type=float, default=10.0,
                    help="[s] simulator wait for a command before its safe hold (longer than "
                    "the planner's own state_timeout of 3 s)")
+    p.add_argument("--start-delay", type=float, default=1.0,
+                   help="[s] the simulator starts this long after its publishers have "
+                   "matched every subscriber (the subscribers' side of matching may lag)")
     p.add_argument("--drain-time", type=float, default=4.0,
                    help="[s] wait after the last frame before the recorder is stopped")
     p.add_argument("--no-evaluate", action="store_true")
@@ -213,7 +216,12 @@ def main(argv: list[str] | None = None) -> int:
         ros2run("sim", "gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={n}",
                 "-p", f"box_width:={width}", "-p", f"seed:={seed}",
                 "-p", f"material:={args.material}", "-p", f"controlled_steps:={args.steps}",
-                "-p", "autostart:=false", "-p", f"command_timeout:={args.command_timeout}")
+                "-p", "autostart:=false", "-p", f"command_timeout:={args.command_timeout}",
+                # the start waits until the sim's publishers have matched every subscriber
+                # (box_state: model, recorder, this driver; cloud: model, recorder): under
+                # load the publisher's side lagged and frame 0 was lost (a safe command)
+                "-p", "start_subscribers:=3", "-p", "start_cloud_subscribers:=2",
+                "-p", f"start_delay:={args.start_delay}")
         ros2run("model", "gran_model", "model_node", "--ros-args", "-p",
                 f"model_dir:={args.model}")
         ros2run("ddp", "gran_ddp", "ddp_node", "--ros-args", "-p", f"model_dir:={args.model}",

@@ -13,7 +13,8 @@ sim_node:
     settle_frames: 6           # C+1 uncontrolled frames
     controlled_steps: 90       # N
     autostart: true            # false: idle until /gran/sim/reset with start=true
-    start_subscribers: 0       # autostart waits for this many /gran/box_state subscribers
+    start_subscribers: 0       # a start waits for this many /gran/box_state subscribers
+    start_cloud_subscribers: 0 # and for this many /gran/cloud subscribers
     start_delay: 0.5           # [s] and then this long (the subscribers' side of matching)
     accel_file: ""             # free_run: accelerations (.npy/.csv/.json or a bag)
     free_run_rate: 60.0        # free_run: frames per second, 0 = as fast as possible

@@ -43,11 +43,14 @@ SPECS = [
     ParamSpec("settle_frames", 6, "uncontrolled leading frames (C+1)", 1, 1000),
     ParamSpec("controlled_steps", 90, "controlled steps N of an episode", 1, 100_000),
     ParamSpec("autostart", True, "start the episode at launch (else wait for a reset)"),
-    ParamSpec("start_subscribers", 0, "autostart waits until /gran/box_state has this many "
-              "subscribers (so that no frame is published before the loop is connected)",
-              0, 100),
-    ParamSpec("start_delay", 0.5, "[s] autostart waits this long after start_subscribers is "
-              "reached (DDS matching is asymmetric: the subscriber's side may lag)", 0.0, 60.0),
+    ParamSpec("start_subscribers", 0, "a start (autostart or reset with start=true) waits "
+              "until /gran/box_state has matched this many subscribers (so that no frame is "
+              "published before the loop is connected)", 0, 100),
+    ParamSpec("start_cloud_subscribers", 0, "a start also waits until /gran/cloud has "
+              "matched this many subscribers", 0, 100),
+    ParamSpec("start_delay", 0.5, "[s] a gated start waits this long after the subscriber "
+              "counts are reached (DDS matching is asymmetric: the subscriber's side may lag)",
+              0.0, 60.0),
     ParamSpec("accel_file", "", "free_run: accelerations of the controlled steps (.npy, "
               ".csv/.txt one per line, .json list, or a bag directory with /gran/box_command)"),
     ParamSpec("free_run_rate", 60.0, "free_run: frames per second (0: as fast as possible)",
@@ -154,6 +157,7 @@ def main(args: list[str] | None = None) -> int:
             self.frame = None
             self.last_free_run = 0.0
             self.matched_at: float | None = None
+            self.waiting_since = time.monotonic()
             period = 0.005
             if self.p["mode"] == "free_run" and self.p["free_run_rate"] > 0:
                 period = min(period, 1.0 / self.p["free_run_rate"])
@@ -175,13 +179,26 @@ def main(args: list[str] | None = None) -> int:
             self.pub_walls.publish(walls_msg(self.sim.wall_particles()))
             self.running = False
             self.pending_start = start
-            if start and self.p["start_subscribers"] == 0:
+            self.waiting_since, self.matched_at = time.monotonic(), None
+            if start and not self.start_gated():
                 self.start()
             self.get_logger().info(
                 f"episode {self.episode_id}: {self.cfg.material}, {self.cfg.scene.n_particles} "
                 f"particles, width {width:.3f} m, {self.sim.substeps} substeps/frame, mode "
                 f"{self.p['mode']}, {'starting' if start else 'idle until reset(start=true)'}")
             return self.episode_id
+
+        def start_gated(self) -> bool:
+            """True if a start must wait for subscribers (start_subscribers > 0 or
+            start_cloud_subscribers > 0)."""
+            return self.p["start_subscribers"] > 0 or self.p["start_cloud_subscribers"] > 0
+
+        def subscribers_matched(self) -> bool:
+            """The publisher side of DDS matching: /gran/box_state and /gran/cloud have
+            matched the required number of subscribers."""
+            return (self.pub_state.get_subscription_count() >= self.p["start_subscribers"]
+                    and self.pub_cloud.get_subscription_count()
+                    >= self.p["start_cloud_subscribers"])
 
         def start(self) -> None:
             """Start stepping the episode: publish frame 0 and let tick() advance."""
@@ -219,12 +236,19 @@ def main(args: list[str] | None = None) -> int:
         # -- callbacks ----------------------------------------------------------------
         def tick(self) -> None:
             if not self.running:
-                if (self.pending_start and self.pub_state.get_subscription_count()
-                        >= self.p["start_subscribers"]):
+                if self.pending_start and self.subscribers_matched():
                     now = time.monotonic()
                     self.matched_at = self.matched_at or now
                     if now - self.matched_at >= self.p["start_delay"]:
                         self.start()
+                elif self.pending_start and time.monotonic() - self.waiting_since > 10.0:
+                    self.waiting_since = time.monotonic()
+                    self.get_logger().warn(
+                        "start waits for subscribers: /gran/box_state "
+                        f"{self.pub_state.get_subscription_count()} of "
+                        f"{self.p['start_subscribers']}, /gran/cloud "
+                        f"{self.pub_cloud.get_subscription_count()} of "
+                        f"{self.p['start_cloud_subscribers']}")
                 return
             if self.p["mode"] == "free_run":
                 rate = self.p["free_run_rate"]
@@ -287,9 +311,8 @@ def main(args: list[str] | None = None) -> int:
                                 f"[{self.cfg.scene.block_width}, 5.0]")
                 return resp
             try:
-                resp.episode_id = self.reset_episode(seed, width, start=False)
-                if req.start:
-                    self.start()
+                # a start waits for the subscribers like autostart (start_subscribers)
+                resp.episode_id = self.reset_episode(seed, width, start=bool(req.start))
             except (ConfigError, ValueError) as err:
                 resp.success, resp.message = False, str(err)
                 return resp

@@ -76,3 +76,44 @@ def test_lockstep_timeout_and_bad_commands(tmp_path):
         assert states[0].x == pytest.approx(0.5) and states[0].y == 0.0
     finally:
         sim.stop()
+
+
+def test_reset_start_waits_for_every_subscriber(tmp_path):
+    """reset(start=true) publishes frame 0 only once /gran/box_state and /gran/cloud have
+    matched the required subscribers (closed_loop relies on it: a frame published before the
+    publisher's side matched was lost under load, and with it the first command)."""
+    from gran_msgs.srv import ResetSim
+    sim = RosRun("gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={N_PART}",
+                 "-p", "controlled_steps:=2", "-p", "autostart:=false",
+                 "-p", "start_subscribers:=1", "-p", "start_cloud_subscribers:=1",
+                 "-p", "start_delay:=0.2", log_dir=tmp_path)
+    try:
+        with ros_context() as ctx:
+            node = rclpy.create_node("sim_start_tester", context=ctx)
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(node)
+            states: dict[int, BoxState] = {}
+            clouds: list[int] = []
+            node.create_subscription(BoxState, topics.BOX_STATE,
+                                     lambda m: states.__setitem__(m.step, m),
+                                     qos(topics.BOX_STATE, 100))
+            reset = node.create_client(ResetSim, topics.RESET_SERVICE)
+            assert spin_until(ex, reset.service_is_ready, 120.0), sim.log()[-3000:]
+            fut = reset.call_async(ResetSim.Request(start=True))
+            assert spin_until(ex, fut.done, 30.0) and fut.result().success
+            # box_state is matched, /gran/cloud has nobody: the episode must not start
+            spin_until(ex, lambda: bool(states), 3.0)
+            assert not states, "the simulator started before /gran/cloud had a subscriber"
+            node.create_subscription(
+                PointCloud2, topics.CLOUD,
+                lambda m: clouds.append(stamp_to_step(m.header.stamp.sec,
+                                                      m.header.stamp.nanosec)),
+                qos(topics.CLOUD, 100))
+            assert spin_until(ex, lambda: 5 in states and 5 in clouds, 30.0), \
+                sim.log()[-3000:]
+            node.destroy_node()
+            ex.shutdown()
+        assert sorted(states)[:6] == list(range(6))
+        assert sorted(clouds)[:6] == list(range(6)), "frame 0 was lost"
+    finally:
+        sim.stop()
