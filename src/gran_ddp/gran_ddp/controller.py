@@ -8,10 +8,11 @@ state). A step whose C+1 frames are incomplete gets the safe command with the re
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from gran_ddp.box_guard import BoxGuard
 from gran_ddp.execution import Command, ExecutionMode, PlanExecutor, StoredPlan
 from gran_ddp.ilqr import ILQRResult
 from gran_ddp.planner import PlannerConfig, plan
@@ -29,10 +30,12 @@ class ReplanInfo:
 class ClosedLoopController:
     def __init__(self, model: object, cfg: PlannerConfig, mode: str = "feedback",
                  replan_interval: int = 1, brake_time: float = 0.25,
-                 mpc_scheme: str = "rti") -> None:
+                 mpc_scheme: str = "rti", box_guard: bool = True) -> None:
         """``mpc_scheme``: "rti" (default; one real-time iteration of gran_ddp.rti every
         ``replan_interval`` steps, 1 = every step) or "replan" (a warm-started plan of
-        ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps)."""
+        ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps). ``box_guard``:
+        project every planned command onto the accelerations that keep the task's hard box
+        constraints satisfiable (gran_ddp.box_guard; counts in ``guard_counts``)."""
         from gran_ddp.granular_system import GranularSystem
         if mpc_scheme not in ("rti", "replan"):
             raise ValueError(f"mpc_scheme must be 'rti' or 'replan', got {mpc_scheme!r}")
@@ -42,6 +45,9 @@ class ClosedLoopController:
         self.rti = None  # gran_ddp.rti.RealTimeIteration while a plan is installed (rti)
         self.layout = GranularSystem(model).layout
         self.dt = float(model.dt)
+        self.use_guard = box_guard
+        self.guard = self._make_guard()
+        self.guard_counts: dict[str, int] = {}
         self.executor = PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max,
                                      u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
                                      brake_time=brake_time, replan_interval=replan_interval)
@@ -53,6 +59,15 @@ class ClosedLoopController:
         self.end_step = -1            # last step with a planned command
         self.commanded: set[int] = set()
         self.replans: list[ReplanInfo] = []
+
+    def _make_guard(self) -> BoxGuard | None:
+        if not self.use_guard:
+            return None
+        cfg, w = self.cfg, self.cfg.weights
+        return BoxGuard(T=self.dt, u_max=cfg.u_max,
+                        x_min=w.workspace_min_x if cfg.workspace_constraint else None,
+                        x_max=w.workspace_max_x if cfg.workspace_constraint else None,
+                        terminal_speed=cfg.terminal_speed)
 
     @property
     def mode(self) -> ExecutionMode:
@@ -81,6 +96,8 @@ class ClosedLoopController:
                                                              result),
                 ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max))
             self.rti.reset(result, start_step)
+        self.guard = self._make_guard()  # from the cfg of this plan
+        self.guard_counts.clear()
         self.target = target
         self.start_step = start_step
         self.end_step = start_step + result.horizon - 1
@@ -125,9 +142,27 @@ class ClosedLoopController:
             if (self.mode is ExecutionMode.MPC and step > self.start_step
                     and self.executor.due_for_replan(step)):
                 self._replan(step, X)
-            cmd = self.executor.command(step, X)
+            cmd = self._guarded(self.executor.command(step, X))
         self.commanded.add(step)
         return cmd
+
+    def _guarded(self, cmd: Command) -> Command:
+        """cmd projected by the box guard (from the exact box position and velocity of the
+        step's frame: b = (p_k + p_{k-1}) / 2, v = (p_k - p_{k-1}) / T)."""
+        if self.guard is None or cmd.step - 1 not in self.states or cmd.step not in self.states:
+            return cmd
+        p1, p0 = self.states[cmd.step][1][0], self.states[cmd.step - 1][1][0]
+        res = self.guard.apply(float(cmd.u[0]), 0.5 * (p1 + p0), (p1 - p0) / self.dt,
+                               self.end_step - cmd.step + 1)
+        if not res.changed:
+            return cmd
+        self.guard_counts[res.active] = self.guard_counts.get(res.active, 0) + 1
+        u = cmd.u.copy()
+        u[0] = res.a
+        self.executor.last_u = u.copy()  # what was applied (MPC's previous control)
+        return replace(cmd, u=u, clipped=True,
+                       reason=f"box guard ({res.active}): {float(cmd.u[0]):.3f} -> "
+                              f"{res.a:.3f} m/s^2")
 
     def last_velocity(self, before: int) -> float | None:
         """Box x velocity (m/s) from the two newest consecutive known frames < `before`."""

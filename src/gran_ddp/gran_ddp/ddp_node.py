@@ -52,6 +52,9 @@ SPECS = [
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
+    ParamSpec("box_guard", True, "project every planned command onto the accelerations that "
+              "keep the final box speed and the workspace bounds satisfiable on the exact box "
+              "kinematics (gran_ddp.box_guard)"),
     ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),
 ]
 
@@ -133,7 +136,8 @@ def main(args: list[str] | None = None) -> int:
         def make_controller(self, model, mode: str) -> ClosedLoopController:
             return ClosedLoopController(model, self.cfg, mode=mode,
                                         replan_interval=self.p["replan_interval"],
-                                        brake_time=self.p["brake_time"])
+                                        brake_time=self.p["brake_time"],
+                                        box_guard=self.p["box_guard"])
 
         # -- planning ------------------------------------------------------------------
         def on_goal(self, goal) -> GoalResponse:
@@ -242,11 +246,14 @@ def main(args: list[str] | None = None) -> int:
                 cmd = self.ctrl.command(step)
                 if cmd.source == "safe":
                     self.warn(f"safe command for step {step}: {cmd.reason}")
+                elif cmd.reason:  # the box guard moved it
+                    self.get_logger().info(f"step {step}: {cmd.reason}")
                 self.publish(cmd)
                 # the wait for the next state starts now, not before a (slow) MPC re-plan
                 self.last_state_time = time.monotonic()
                 if step == self.ctrl.end_step:
-                    self.get_logger().info(f"plan executed up to step {step}")
+                    self.get_logger().info(f"plan executed up to step {step}; box guard "
+                                           f"acted {dict(self.ctrl.guard_counts)}")
 
         def publish(self, cmd) -> None:
             plan = self.ctrl.executor.plan

@@ -141,3 +141,25 @@ def test_missing_frames_give_the_safe_command(model, target):
     ctrl.install(res, start_step=5, target=target)
     cmd = ctrl.command(5)  # no states at all
     assert cmd.source == "safe" and "not all projected" in cmd.reason and cmd.u[0] == 0.0
+
+
+@pytest.mark.parametrize("guard", [True, False])
+def test_box_guard_ends_a_bad_plan_at_rest_inside_the_workspace(model, target, guard):
+    """A plan that pushes at +3 m/s^2 to the end (the box leaves at ~0.75 m/s): with the
+    guard the executed commands end with |v_N| <= 0.02 m/s, without it they do not."""
+    from dataclasses import replace
+    cfg = PlannerConfig(horizon=15, max_iterations=0, u_max=3.0)
+    res, system, _ = plan(model, target, cfg)
+    bad = replace(res, U=np.full_like(res.U, 3.0), K=np.zeros_like(res.K))
+    ctrl = ClosedLoopController(model, cfg, mode="open_loop", box_guard=guard)
+    ctrl.install(bad, start_step=5, target=target)
+    L = system.layout
+    X, cmds = _run(ctrl, system, res.X[0], 15, disturbance=0.0)
+    p = X.reshape(L.num_frames, -1)[:, -2]  # box coordinates p_x of the last C+1 frames
+    v_end = (p[-1] - p[-2]) / model.dt
+    if guard:
+        assert abs(v_end) <= 0.02 and sum(ctrl.guard_counts.values()) > 0
+        assert any("box guard (terminal_speed)" in c.reason for c in cmds)
+    else:
+        assert abs(v_end) > 0.5 and not ctrl.guard_counts
+    assert all(abs(c.u[0]) <= 3.0 for c in cmds)

@@ -120,8 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-delay", type=float, default=1.0,
                    help="[s] the simulator starts this long after its publishers have "
                    "matched every subscriber (the subscribers' side of matching may lag)")
-    p.add_argument("--drain-time", type=float, default=4.0,
-                   help="[s] wait after the last frame before the recorder is stopped")
+    p.add_argument("--drain-time", type=float, default=20.0,
+                   help="[s] after the last frame, wait at most this long for the recorder to "
+                   "confirm the episode's last messages before it is stopped")
     p.add_argument("--no-evaluate", action="store_true")
     p.add_argument("--kill-planner-at", type=int, default=-1,
                    help="fault injection: SIGKILL the planner when this step is reached")
@@ -155,6 +156,24 @@ def recorder_ready(log_text: str, expected: dict[str, int] | None = None) -> boo
         counts[topic] = int(k)
     want = recorded_publishers() if expected is None else expected
     return all(counts.get(t, 0) >= n for t, n in want.items())
+
+
+_RECEIVED = re.compile(r"^record: received (\d+) messages on (\S+)$", re.M)
+
+
+def expected_messages(frames: int, steps: int) -> dict[str, int]:
+    """Messages one episode of `frames` frames and `steps` commands puts on each topic the
+    recorder confirms (cloud, box state and subspace state per frame, one command per step)."""
+    from gran_common import topics
+    return {topics.CLOUD: frames, topics.BOX_STATE: frames, topics.SUBSPACE_STATE: frames,
+            topics.BOX_COMMAND: steps}
+
+
+def recorder_received(log_text: str, wanted: dict[str, int]) -> bool:
+    """True once the recorder's log confirms (`record: received N messages on TOPIC`) at
+    least the wanted count on every topic."""
+    got = {t: int(n) for n, t in _RECEIVED.findall(log_text)}
+    return all(got.get(t, 0) >= n for t, n in wanted.items())
 
 
 @quiet_interrupt("closed_loop")
@@ -212,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
         "with SIGKILL?); its children were stopped with it (see logs/)"), indent=1))
     rc = 1
     try:
-        ros2run("record", "gran_eval", "record", "--out", str(out / "bag"))
+        frames = 6 + args.steps  # settle frames 0..5, then N controlled ones
+        ros2run("record", "gran_eval", "record", "--out", str(out / "bag"),
+                *(f"--expect={t}={k}" for t, k in expected_messages(frames, args.steps).items()))
         ros2run("sim", "gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={n}",
                 "-p", f"box_width:={width}", "-p", f"seed:={seed}",
                 "-p", f"material:={args.material}", "-p", f"controlled_steps:={args.steps}",
@@ -392,9 +413,22 @@ def _drive(args, procs, summary, t_start) -> int:
             if max(states) >= last:
                 break
         ep.close()
-        # let the last messages reach the recorder: under load (two CPU-bound processes on 2
-        # cores) 1 s lost the last cloud now and then ("the bag holds 35 of 36 frames")
-        _pause(node, args.drain_time)
+        # stop the recorder only once it confirms the episode's last messages (its
+        # "received N messages on TOPIC" lines); a fixed pause lost the last cloud under load.
+        # Topics of a dead model / planner are not awaited (fault runs).
+        wanted = expected_messages(last + 1, args.steps)
+        if not procs["model"].alive():
+            wanted.pop(topics.SUBSPACE_STATE)
+        if not procs["ddp"].alive():
+            wanted.pop(topics.BOX_COMMAND)
+        rec_log = procs["record"].log_path
+        try:
+            spin_until(lambda: recorder_received(rec_log.read_text(), wanted),
+                       "waiting for the recorder to confirm the last messages",
+                       args.drain_time, tolerate=("ddp", "model"))
+        except TimeoutError:  # what is missing is reported by the bag check
+            summary["recorder_unconfirmed"] = sorted(
+                t for t in wanted if not recorder_received(rec_log.read_text(), {t: wanted[t]}))
         for name in ("record", "sim"):
             if not procs[name].alive():
                 raise RunFailed(f"{name} exited (code {procs[name].proc.returncode}) during "
@@ -425,13 +459,6 @@ def _bag_incomplete(bag: Path, frames: int) -> str:
         return (f"the bag holds {n} of the episode's {frames} frames (the recorder stopped "
                 "during the episode?)")
     return ""
-
-
-def _pause(node, seconds: float) -> None:
-    import rclpy
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
 
 
 if __name__ == "__main__":

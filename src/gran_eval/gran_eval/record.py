@@ -16,7 +16,9 @@ subscriptions exist and signals are handled; `record: matched TOPIC: K publisher
 when the recorder's side of a subscription matched a publisher. DDS discovery is asymmetric:
 a publisher may see the recorder before the recorder sees it, and what it publishes on a
 volatile topic in between is lost, so a caller that must not lose the first messages waits
-for the "matched" line of that topic.
+for the "matched" line of that topic. At the other end, `--expect TOPIC=N` prints
+`record: received N messages on TOPIC` once the N-th message of TOPIC is in the bag, so a
+caller can stop the recorder when the episode's last messages are recorded, not after a guess.
 """
 from __future__ import annotations
 
@@ -71,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after SEC seconds (wall clock)")
     p.add_argument("--depth", type=int, default=RECORDER_DEPTH, metavar="N",
                    help=f"keep-last depth of every subscription (default {RECORDER_DEPTH})")
+    p.add_argument("--expect", action="append", default=[], metavar="TOPIC=N",
+                   help="print 'record: received N messages on TOPIC' once N messages of "
+                        "TOPIC are recorded (repeatable; lets a caller confirm the last frame)")
     p.add_argument("--discovery-period", type=float, default=0.25, metavar="SEC",
                    help="how often the graph is polled for topics still to subscribe")
     return p
@@ -87,6 +92,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         parser.error(f"--depth must be >= 1, got {args.depth}")
     if not args.discovery_period > 0:
         parser.error(f"--discovery-period must be > 0, got {args.discovery_period}")
+    args.expected = {}
+    for item in args.expect:
+        topic, _, n = item.rpartition("=")
+        if not topic.startswith("/") or not n.isdigit() or int(n) < 1:
+            parser.error(f"--expect {item!r}: must be TOPIC=N with an absolute topic name and "
+                         "N >= 1")
+        args.expected[topic] = int(n)
     try:
         args.typed, args.pending = parse_topic_args(args.topics)
     except RecordingError as exc:
@@ -108,6 +120,7 @@ class RecorderNode:
         self.rec = BagRecorder(args.out, storage=args.storage, time_source=args.time_source,
                                max_messages=args.max_messages, compression=args.compression)
         self.subs: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
         self._warned: set[str] = set()
         for topic, msgtype in args.typed.items():
             self._subscribe(topic, msgtype)
@@ -144,6 +157,9 @@ class RecorderNode:
         from gran_eval.rosio import offered_qos
         now = self.node.get_clock().now().nanoseconds
         self.rec.write(topic, raw, now, offered=lambda: offered_qos(self.node, topic))
+        n = self.counts[topic] = self.counts.get(topic, 0) + 1
+        if n == self.args.expected.get(topic):
+            print(f"record: received {n} messages on {topic}", flush=True)
 
     def _discover(self) -> None:
         graph = self.node.get_topic_names_and_types()

@@ -2,7 +2,12 @@
 from __future__ import annotations
 
 from gran_common import topics
-from gran_eval.closed_loop import recorded_publishers, recorder_ready
+from gran_eval.closed_loop import (
+    expected_messages,
+    recorded_publishers,
+    recorder_ready,
+    recorder_received,
+)
 
 
 def _line(topic: str, k: int, what: str = "matched") -> str:
@@ -17,3 +22,16 @@ def test_waits_for_both_command_publishers():
     assert not recorder_ready(base + _line(topics.BOX_COMMAND, 2)
                               + _line(topics.BOX_COMMAND, 1, "unmatched"))
     assert not recorder_ready("")
+
+
+def test_recorder_stops_only_after_confirming_the_last_messages():
+    want = expected_messages(36, 30)
+    assert want == {topics.CLOUD: 36, topics.BOX_STATE: 36, topics.SUBSPACE_STATE: 36,
+                    topics.BOX_COMMAND: 30}
+    lines = {t: f"record: received {n} messages on {t}\n" for t, n in want.items()}
+    assert recorder_received("".join(lines.values()), want)
+    for t in want:  # any one topic unconfirmed: keep waiting
+        assert not recorder_received("".join(v for k, v in lines.items() if k != t), want)
+    assert not recorder_received(f"record: received 35 messages on {topics.CLOUD}\n",
+                                 {topics.CLOUD: 36})
+    assert recorder_received("", {})

@@ -107,7 +107,8 @@ def test_record_real_topics_then_sigint_closes_the_bag(node, tmp_path):
     info_pub = n.create_publisher(EpisodeInfo, topics.EPISODE_INFO, LATCHED)
     info_pub.publish(EpisodeInfo(episode_id="ep-latched", num_particles=25))  # before recorder
     bag = tmp_path / "bag"
-    rec = RosRun("gran_eval", "record", "--out", str(bag), log_dir=tmp_path)
+    rec = RosRun("gran_eval", "record", "--out", str(bag), f"--expect={topics.CLOUD}=12",
+                 f"--expect={topics.BOX_STATE}=13", log_dir=tmp_path)
     try:
         cloud_pub = n.create_publisher(PointCloud2, topics.CLOUD, RELIABLE)
         box_pub = n.create_publisher(BoxState, topics.BOX_STATE, RELIABLE)
@@ -122,6 +123,9 @@ def test_record_real_topics_then_sigint_closes_the_bag(node, tmp_path):
         plan_pub.publish(Plan(horizon=3, target_name="flat", cost_per_iteration=[3.0, 1.0]))
         got = wait_partial(bag, tmp_path / "scratch", 2 * 12 + 2, 20)
         assert len(got) == 26, rec.log()
+        # --expect: the 12th cloud is confirmed; the 13th box state never came
+        assert f"record: received 12 messages on {topics.CLOUD}" in rec.log(), rec.log()
+        assert "messages on /gran/box_state" not in rec.log()
         assert rec.alive()
     finally:
         code = rec.stop(signal.SIGINT)
@@ -267,6 +271,11 @@ def test_help_and_bad_arguments(tmp_path):
                           "not a topic"], capture_output=True, text=True, env=node_env(),
                          timeout=60)
     assert bad.returncode == 2 and "invalid topic name" in bad.stderr
+    for item in ("gran/cloud=3", "/gran/cloud=0", "/gran/cloud=x", "/gran/cloud"):
+        bad = subprocess.run(["ros2", "run", "gran_eval", "record", "--out",
+                              str(tmp_path / "b"), f"--expect={item}"], capture_output=True,
+                             text=True, env=node_env(), timeout=60)
+        assert bad.returncode == 2 and "must be TOPIC=N" in bad.stderr, (item, bad.stderr)
     missing = subprocess.run(["ros2", "run", "gran_eval", "play", str(tmp_path / "none")],
                              capture_output=True, text=True, env=node_env(), timeout=60)
     assert missing.returncode == 2 and "does not exist" in missing.stderr

@@ -1,0 +1,181 @@
+"""Execution-time guard of the hard box constraints on the exactly known box kinematics.
+
+The planner (gran_ddp.al_ilqr) treats the final box speed |v_N| <= v_tol and the workspace
+x_min <= b_k <= x_max as hard constraints, but a plan that stopped at its iteration cap, a
+real-time MPC iteration (gran_ddp.rti, one Gauss-Newton step) or feedback on a measured state
+can still violate them by a little: the suite measured final speeds up to 0.033 m/s and
+boxes at 0.807 m. The box, unlike the sand, is not learned: under a piecewise-constant
+acceleration ``a`` over a frame of length T the simulator integrates it exactly
+(gran_model.stacked_state)::
+
+    b' = b + T v + T^2 a / 2,     v' = v + T a.
+
+So the set of commands that keep both constraints *satisfiable* is known exactly, and the
+guard projects each command onto it (the closest admissible acceleration, |a| <= u_max):
+
+- **workspace (viability):** after the frame, the braking manoeuvre (a = -sign(v) min(u_max,
+  |v| / T) per frame until rest) must keep the box inside [x_min + margin, x_max - margin],
+  and so must the frame itself (its extremum when v changes sign within it). Admissible ``a``
+  form an interval: the right bound is monotone decreasing in a, the left one increasing; both
+  ends are found by bisection.
+- **terminal speed (reachability):** with r commands left including this one,
+  |v'| <= v_tol' + (r - 1) T u_max (v_tol' = v_tol minus a margin), i.e. the box can still be
+  at rest within tolerance after the last command; at the last command |v'| <= v_tol'.
+
+Priority when the two cannot both hold (a box already outside, or too fast to stop): |a| <=
+u_max always, then the workspace, then the terminal speed. Plain Python floats; the
+controller applies it to every planned command (open loop, feedback, MPC) and reports how
+often it acted.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["BoxGuard", "GuardResult", "braking_extent"]
+
+
+def _frame_extent(b: float, v: float, a: float, T: float) -> tuple[float, float, float, float]:
+    """(b', v', lowest, highest box position within the frame) under constant ``a``."""
+    b1 = b + T * v + 0.5 * T * T * a
+    v1 = v + T * a
+    lo, hi = min(b, b1), max(b, b1)
+    if a != 0.0:
+        t = -v / a  # velocity zero inside the frame: position extremum
+        if 0.0 < t < T:
+            bt = b + v * t + 0.5 * a * t * t
+            lo, hi = min(lo, bt), max(hi, bt)
+    return b1, v1, lo, hi
+
+
+def braking_extent(b: float, v: float, u_max: float, T: float,
+                   max_frames: int = 10_000) -> tuple[float, float]:
+    """Lowest and highest box position [m] while braking from (b [m], v [m/s]) to rest with
+    |a| <= u_max [m/s^2], frame by frame (a = -sign(v) min(u_max, |v| / T), the fastest stop
+    a piecewise-constant command can make; the last frame ends exactly at rest)."""
+    lo = hi = b
+    for _ in range(max_frames):
+        if v == 0.0:
+            break
+        a = -math.copysign(min(u_max, abs(v) / T), v)
+        b, v, flo, fhi = _frame_extent(b, v, a, T)
+        if abs(v) < 1e-15:
+            v = 0.0
+        lo, hi = min(lo, flo), max(hi, fhi)
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class GuardResult:
+    """What the guard made of one command: ``a`` [m/s^2] (applied), ``changed``, and which
+    constraint moved it ("workspace", "terminal_speed" or "")."""
+
+    a: float
+    changed: bool
+    active: str
+
+
+@dataclass(frozen=True)
+class BoxGuard:
+    """Hard box limits of an episode. ``T`` [s] frame time; ``u_max`` [m/s^2]; ``x_min``,
+    ``x_max`` [m] workspace of the box position (None: unbounded side); ``terminal_speed``
+    [m/s] (None: none); ``margin_x`` [m] and ``margin_v`` [m/s] keep the guard strictly
+    inside the limits (floating point, the settling tolerance of the scores)."""
+
+    T: float
+    u_max: float
+    x_min: float | None = None
+    x_max: float | None = None
+    terminal_speed: float | None = None
+    margin_x: float = 1e-3
+    margin_v: float = 2e-3
+
+    def __post_init__(self) -> None:
+        if not (self.T > 0 and self.u_max > 0):
+            raise ValueError(f"T = {self.T} s and u_max = {self.u_max} m/s^2 must be > 0")
+        if (self.x_min is not None and self.x_max is not None
+                and not self.x_max - self.x_min > 2 * self.margin_x):
+            raise ValueError(f"workspace [{self.x_min}, {self.x_max}] m must be wider than "
+                             f"2 margin_x = {2 * self.margin_x} m")
+        if self.terminal_speed is not None and not self.terminal_speed > self.margin_v:
+            raise ValueError(f"terminal_speed = {self.terminal_speed} m/s must exceed "
+                             f"margin_v = {self.margin_v} m/s")
+
+    # -- the admissible sets -------------------------------------------------------------
+    def _right_ok(self, b: float, v: float, a: float) -> bool:
+        b1, v1, _, hi = _frame_extent(b, v, a, self.T)
+        return max(hi, braking_extent(b1, v1, self.u_max, self.T)[1]) \
+            <= self.x_max - self.margin_x
+
+    def _left_ok(self, b: float, v: float, a: float) -> bool:
+        b1, v1, lo, _ = _frame_extent(b, v, a, self.T)
+        return min(lo, braking_extent(b1, v1, self.u_max, self.T)[0]) \
+            >= self.x_min + self.margin_x
+
+    def _bisect(self, ok, lo: float, hi: float, want_high: bool, iters: int = 40) -> float:
+        """Boundary of a monotone predicate on [lo, hi]: the largest ok a (want_high, ok(lo)
+        true) or the smallest ok a (ok(hi) true)."""
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            if ok(mid) == want_high:
+                lo = mid
+            else:
+                hi = mid
+        return lo if want_high else hi
+
+    def workspace_interval(self, b: float, v: float) -> tuple[float, float] | None:
+        """Admissible accelerations [a_lo, a_hi] for the workspace from box position b [m]
+        and velocity v [m/s]; None if no |a| <= u_max keeps the box viable."""
+        u = self.u_max
+        lo, hi = -u, u
+        if self.x_max is not None:
+            right = lambda a: self._right_ok(b, v, a)  # noqa: E731
+            if not right(-u):
+                return None
+            hi = u if right(u) else self._bisect(right, -u, u, want_high=True)
+        if self.x_min is not None:
+            left = lambda a: self._left_ok(b, v, a)  # noqa: E731
+            if not left(u):
+                return None
+            lo = -u if left(-u) else self._bisect(left, -u, u, want_high=False)
+        return (lo, hi) if lo <= hi else None
+
+    def terminal_interval(self, v: float, remaining: int) -> tuple[float, float] | None:
+        """Admissible accelerations for the terminal speed with ``remaining`` >= 1 commands
+        left including this one; None if there is no terminal constraint."""
+        if self.terminal_speed is None:
+            return None
+        c = self.terminal_speed - self.margin_v + (remaining - 1) * self.T * self.u_max
+        return ((-c - v) / self.T, (c - v) / self.T)
+
+    # -- the projection ------------------------------------------------------------------
+    def apply(self, a: float, b: float, v: float, remaining: int) -> GuardResult:
+        """The admissible acceleration closest to ``a`` [m/s^2] for a box at ``b`` [m] with
+        velocity ``v`` [m/s] and ``remaining`` commands left (this one included)."""
+        if remaining < 1:
+            raise ValueError(f"remaining = {remaining} must be >= 1")
+        u = self.u_max
+        a0 = min(max(float(a), -u), u)
+        out, active = a0, ""
+        ws = None if self.x_min is None and self.x_max is None \
+            else self.workspace_interval(b, v)
+        if ws is None and (self.x_min is not None or self.x_max is not None):
+            # not viable: brake toward the inside as hard as allowed
+            mid = 0.5 * ((self.x_min if self.x_min is not None else b)
+                         + (self.x_max if self.x_max is not None else b))
+            out, active = (u if b + v * self.T < mid else -u), "workspace"
+            return GuardResult(out, out != float(a), active)
+        lo, hi = ws if ws is not None else (-u, u)
+        if not lo <= out <= hi:
+            out, active = min(max(out, lo), hi), "workspace"
+        term = self.terminal_interval(v, remaining)
+        if term is not None:
+            tlo, thi = max(term[0], lo), min(term[1], hi)
+            if tlo <= thi:
+                if not tlo <= out <= thi:
+                    out, active = min(max(out, tlo), thi), "terminal_speed"
+            else:  # cannot reach the terminal speed inside the workspace: closest to it
+                target = min(max(-v / self.T, lo), hi)
+                if target != out:
+                    out, active = target, "terminal_speed"
+        return GuardResult(out, out != float(a), active)

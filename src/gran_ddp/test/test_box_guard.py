@@ -1,0 +1,93 @@
+"""gran_ddp.box_guard: known answers and a randomised closed-loop check of the guarantee."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gran_ddp.box_guard import BoxGuard, braking_extent
+
+T = 1.0 / 60.0
+GUARD = BoxGuard(T=T, u_max=8.0, x_min=0.2, x_max=0.8, terminal_speed=0.02)
+
+
+def _step(b: float, v: float, a: float) -> tuple[float, float]:
+    """The simulator's exact box integration over one frame (gran_model.stacked_state)."""
+    return b + T * v + 0.5 * T * T * a, v + T * a
+
+
+def test_braking_extent_known_answer():
+    # 0.4 m/s braked at 8 m/s^2 stops after exactly 3 frames, v^2 / (2 u) = 10 mm later
+    lo, hi = braking_extent(0.5, 0.4, 8.0, T)
+    assert lo == 0.5 and hi == pytest.approx(0.51, abs=1e-12)
+    # -0.3 m/s: two full frames (-> -1/30 m/s), then a = -v / T = 2 m/s^2 in the last one,
+    # so the stop is longer than the continuous v^2 / (2 u) = 5.625 mm
+    lo, hi = braking_extent(0.5, -0.3, 8.0, T)
+    dist = ((0.3 + 1 / 6) + (1 / 6 + 1 / 30) + 1 / 30) * T / 2
+    assert hi == 0.5 and lo == pytest.approx(0.5 - dist, abs=1e-12) and dist > 0.005625
+    assert braking_extent(0.3, 0.0, 8.0, T) == (0.3, 0.3)
+
+
+def test_admissible_commands_pass_unchanged_and_bounds_are_tight():
+    r = GUARD.apply(1.5, 0.5, 0.1, 40)  # far from every limit
+    assert not r.changed and r.a == 1.5 and r.active == ""
+    assert GUARD.apply(30.0, 0.5, 0.0, 40).a == 8.0  # |a| <= u_max always
+    # last command: the only admissible a bring |v'| within 0.02 - margin
+    r = GUARD.apply(0.0, 0.5, 0.1, 1)
+    assert r.changed and r.active == "terminal_speed"
+    assert abs(0.1 + T * r.a) == pytest.approx(0.018, abs=1e-9)
+    assert GUARD.apply(0.0, 0.5, 0.3, 1).a == -8.0  # cannot reach it: as close as allowed
+    # heading to the right wall: the admissible upper end stops exactly at x_max - margin
+    b, v = 0.785, 0.35
+    lo, hi = GUARD.workspace_interval(b, v)
+    assert -8.0 < hi < 8.0
+    b1, v1 = _step(b, v, hi)
+    assert braking_extent(b1, v1, 8.0, T)[1] == pytest.approx(0.799, abs=1e-9)
+    assert GUARD.apply(5.0, b, v, 40).a == pytest.approx(hi)
+
+
+def test_not_viable_brakes_inward():
+    r = GUARD.apply(3.0, 0.81, 0.5, 30)  # outside and moving out: full braking
+    assert r.a == -8.0 and r.active == "workspace"
+    assert GUARD.apply(-3.0, 0.15, -0.2, 30).a == 8.0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_plans_end_at_rest_inside_the_workspace(seed):
+    """Random nominal commands from random viable starts: with the guard, every frame stays
+    in [0.2, 0.8] and the final speed is <= 0.02 m/s; without it most runs violate (so the
+    check can fail)."""
+    rng = np.random.default_rng(seed)
+    violations_unguarded = 0
+    for _ in range(50):
+        n = int(rng.integers(1, 60))
+        b, v = rng.uniform(0.3, 0.7), rng.uniform(-0.3, 0.3)
+        nominal = rng.uniform(-8, 8, n) * (rng.random(n) < 0.7)
+        bg, vg, bu, vu = b, v, b, v
+        ok_unguarded = True
+        for k, a in enumerate(nominal):
+            r = GUARD.apply(a, bg, vg, n - k)
+            assert abs(r.a) <= 8.0
+            for t in np.linspace(0, T, 9)[1:]:  # inside the frame too
+                assert 0.2 <= bg + vg * t + 0.5 * r.a * t * t <= 0.8
+            bg, vg = _step(bg, vg, r.a)
+            bu, vu = _step(bu, vu, a)
+            ok_unguarded &= 0.2 <= bu <= 0.8
+        # viable start (|v| small enough to stop in the horizon): the final speed holds
+        if abs(v) <= 0.018 + (n - 1) * T * 8.0 + T * 8.0:
+            assert abs(vg) <= 0.02 + 1e-12, (n, b, v, vg)
+        violations_unguarded += (not ok_unguarded) or abs(vu) > 0.02
+    assert violations_unguarded > 25
+
+
+def test_bad_limits_are_refused():
+    with pytest.raises(ValueError, match="must be > 0"):
+        BoxGuard(T=0.0, u_max=8.0)
+    with pytest.raises(ValueError, match="wider than"):
+        BoxGuard(T=T, u_max=8.0, x_min=0.5, x_max=0.5005)
+    with pytest.raises(ValueError, match="must exceed"):
+        BoxGuard(T=T, u_max=8.0, terminal_speed=0.001)
+    with pytest.raises(ValueError, match="remaining"):
+        GUARD.apply(0.0, 0.5, 0.0, 0)
+    assert math.isfinite(GUARD.apply(0.0, 0.5, 0.0, 1).a)
