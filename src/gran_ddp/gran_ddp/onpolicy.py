@@ -127,25 +127,19 @@ class OnPolicyConfig:
 
 # ---------------------------------------------------------------------------- targets
 def _expand(items: Sequence[str | Path]) -> list[Path]:
-    """Directories -> their *.npz (a suite root -> its tuning/ folder); files stay."""
-    out: list[Path] = []
+    """Directories -> their *.npz (a suite root -> its tuning/ folder); files stay; presets
+    are refused (they are evaluation targets)."""
+    from gran_ddp.targets import expand_target_items
     for item in items:
         if str(item) in PRESETS:
             raise OnPolicyError(f"target {str(item)!r} is an evaluation preset: the on-policy "
                                 "loop uses tuning targets only (make_targets --suite --split "
                                 "tuning)")
-        p = Path(item)
-        if p.is_dir():
-            d = p / "tuning" if (p / "suite.json").is_file() and (p / "tuning").is_dir() else p
-            files = sorted(d.glob("*.npz"))
-            if not files:
-                raise OnPolicyError(f"target directory {p} holds no .npz targets")
-            out += files
-        elif p.is_file():
-            out.append(p)
-        else:
-            raise OnPolicyError(f"target {str(item)!r} is neither a .npz file nor a directory")
-    return out
+    try:
+        return [Path(f) for f in expand_target_items(items, presets=False,
+                                                      suite_split="tuning", what="target")]
+    except TargetError as err:
+        raise OnPolicyError(str(err)) from err
 
 
 def load_tuning_targets(items: Sequence[str | Path]) -> list[tuple[Path, Target]]:

@@ -41,6 +41,43 @@ class TargetError(ValueError):
     """A target that cannot be used (the message says why)."""
 
 
+def expand_target_items(items, presets: bool = True, suite_split: str | None = None,
+                        what: str = "--targets") -> list[str]:
+    """The one reading of a target list (suite, target_baselines, on-policy loop).
+
+    Each item is a directory (its ``*.npz``, sorted; with ``suite_split`` a suite root, i.e.
+    one holding ``suite.json``, stands for its ``suite_split``/ folder), a ``.npz`` file, or
+    (``presets``) a preset name. Returns the targets as strings, in order. TargetError names
+    the bad item and what is allowed: a directory without targets, a missing file, a preset
+    where presets are not allowed, a target named twice.
+    """
+    out: list[str] = []
+    for item in items:
+        name, p = str(item), Path(item)
+        if p.is_dir():
+            d = p
+            if suite_split and (p / "suite.json").is_file() and (p / suite_split).is_dir():
+                d = p / suite_split
+            found = sorted(str(f) for f in d.glob("*.npz"))
+            if not found:
+                raise TargetError(f"{what} {name}: the directory holds no .npz target")
+            out += found
+        elif name in PRESETS:
+            if not presets:
+                raise TargetError(f"{what} {name!r} is a preset; only target files and "
+                                  "directories are allowed here")
+            out.append(name)
+        elif p.is_file():
+            out.append(name)
+        else:
+            allowed = "a directory, a .npz file" + (f" or a preset ({', '.join(PRESETS)})"
+                                                    if presets else "")
+            raise TargetError(f"{what} {name!r}: not {allowed}")
+    if len(set(out)) != len(out):
+        raise TargetError(f"{what} names a target twice: {out}")
+    return out
+
+
 @dataclass
 class Target:
     name: str

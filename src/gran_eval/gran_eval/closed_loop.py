@@ -111,7 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-particles", type=int, default=None,
                    help="simulator particles (default: the model's)")
     p.add_argument("--steps", type=int, default=90, help="controlled steps N")
-    p.add_argument("--max-iterations", type=int, default=10)
+    p.add_argument("--max-iterations", type=int, default=PLAN_ITERATIONS,
+                   help="iteration cap of the first plan (default: the planner's, "
+                   f"{PLAN_ITERATIONS}; gran_ddp.planner.PlannerConfig.max_iterations)")
     p.add_argument("--material", default="ngf", choices=["ngf", "dp"])
     p.add_argument("--timeout", type=float, default=900.0, help="[s] for the whole episode")
     p.add_argument("--command-timeout", type=float, default=10.0,
@@ -158,6 +160,9 @@ def recorder_ready(log_text: str, expected: dict[str, int] | None = None) -> boo
     return all(counts.get(t, 0) >= n for t, n in want.items())
 
 
+# the planner's default iteration cap (a test checks it equals PlannerConfig.max_iterations;
+# not imported here, which would load torch for `--help`)
+PLAN_ITERATIONS = 20
 _RECEIVED = re.compile(r"^record: received (\d+) messages on (\S+)$", re.M)
 
 

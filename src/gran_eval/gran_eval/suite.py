@@ -54,29 +54,10 @@ class SuiteCase:
 
 
 def expand_targets(items: list[str]) -> list[str]:
-    """Directories -> their *.npz (sorted); .npz files and preset names stay as they are."""
-    from gran_ddp.targets import PRESETS
-
-    out: list[str] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(str(f) for f in p.glob("*.npz"))
-            if not found:
-                raise ValueError(f"--targets {item}: the directory holds no .npz target")
-            out += found
-        elif p.suffix == ".npz":
-            if not p.is_file():
-                raise ValueError(f"--targets {item}: no such file")
-            out.append(str(p))
-        elif item in PRESETS:
-            out.append(item)
-        else:
-            raise ValueError(f"--targets {item!r}: not a directory, a .npz file or a preset "
-                             f"({', '.join(PRESETS)})")
-    if len(set(out)) != len(out):
-        raise ValueError(f"--targets names a target twice: {out}")
-    return out
+    """Directories -> their *.npz (sorted); .npz files and preset names stay as they are
+    (gran_ddp.targets.expand_target_items; ValueError names a bad item)."""
+    from gran_ddp.targets import expand_target_items
+    return expand_target_items(items)
 
 
 def target_label(target: str) -> str:

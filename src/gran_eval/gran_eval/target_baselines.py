@@ -154,20 +154,13 @@ def target_baselines(files: Sequence[str | Path], basis: Any | None = None,
 
 
 def expand(items: Sequence[str]) -> list[Path]:
-    """Directories -> their *.npz (sorted), files as they are; BaselineError if none."""
-    out: list[Path] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(p.glob("*.npz"))
-            if not found:
-                raise BaselineError(f"--targets {item}: the directory holds no .npz target")
-            out += found
-        elif p.is_file():
-            out.append(p)
-        else:
-            raise BaselineError(f"--targets {item}: neither a directory nor a file")
-    return out
+    """Directories -> their *.npz (sorted), files as they are (no presets: a baseline needs
+    the target's own motion); BaselineError names a bad item."""
+    from gran_ddp.targets import TargetError, expand_target_items
+    try:
+        return [Path(f) for f in expand_target_items(items, presets=False)]
+    except TargetError as err:
+        raise BaselineError(str(err)) from err
 
 
 def main(argv: list[str] | None = None) -> int:

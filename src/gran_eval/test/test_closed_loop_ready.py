@@ -35,3 +35,11 @@ def test_recorder_stops_only_after_confirming_the_last_messages():
     assert not recorder_received(f"record: received 35 messages on {topics.CLOUD}\n",
                                  {topics.CLOUD: 36})
     assert recorder_received("", {})
+
+
+def test_closed_loop_plans_with_the_planners_iteration_cap():
+    from gran_ddp.planner import PlannerConfig
+    from gran_eval.closed_loop import PLAN_ITERATIONS, build_parser
+    assert PLAN_ITERATIONS == PlannerConfig.max_iterations
+    args = build_parser().parse_args(["--model", "m", "--target", "t", "--out", "o"])
+    assert args.max_iterations == PlannerConfig.max_iterations
