@@ -66,7 +66,10 @@ def test_every_step_has_cloud_state_and_command_in_order(runs):
     ax = {m.step: m.ax for m in msgs[topics.BOX_STATE]}
     for c in msgs[topics.BOX_COMMAND]:
         assert ax[c.step + 1] == pytest.approx(c.accel_x, abs=1e-12)
-        assert c.accel_x == pytest.approx(np.clip(c.feedforward + c.feedback, -8, 8))
+        if c.guarded:  # the box guard moved it toward rest / inside the workspace
+            assert c.clipped and abs(c.accel_x) <= 8.0
+        else:
+            assert c.accel_x == pytest.approx(np.clip(c.feedforward + c.feedback, -8, 8))
         assert len(c.nominal_state) == 108
     preds = [m.step for m in msgs[topics.SUBSPACE_PREDICTION]]
     assert preds == list(range(6, last + 1))

@@ -37,13 +37,16 @@ def _run(out: Path) -> tuple[np.ndarray, np.ndarray, dict]:
                          capture_output=True, text=True, env=node_env(), timeout=900)
     assert res.returncode == 0, f"{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     summary = json.loads((out / "summary.json").read_text())
-    cmds, last_cloud = [], None
+    cmds, last_cloud, plans = [], None, []
     for topic, _, _, msg in read_messages(out / "bag"):
         if topic == topics.BOX_COMMAND:
             cmds.append((msg.step, msg.accel_x))
         elif topic == topics.CLOUD:
             last_cloud = cloud_positions(msg)
+        elif topic == topics.PLAN:
+            plans.append((msg.start_step, msg.horizon))
     cmds.sort()
+    summary["plans"] = plans
     return np.array(cmds), np.asarray(last_cloud), summary
 
 
@@ -57,6 +60,9 @@ def test_same_commands_alone_and_beside_busy_processes(tmp_path):
             p.kill()
             p.wait()
     assert quiet[0].shape == (STEPS, 2), quiet[0].shape
+    # the first plan (steps 5..34) and every real-time re-plan (one per step up to the last
+    # but one) are in the bag, each ending at the task's end
+    assert quiet[2]["plans"] == [(s, 35 - s) for s in range(5, 34)], quiet[2]["plans"]
     assert np.array_equal(quiet[0][:, 0], loaded[0][:, 0])
     diff = np.flatnonzero(quiet[0][:, 1] != loaded[0][:, 1])
     assert diff.size == 0, (

@@ -11,5 +11,6 @@ ddp_node:
     u_max: 8.0             # [m/s^2] control bound
     state_timeout: 3.0     # [s] then the safe command is sent
     brake_time: 0.25       # [s] safe command a = -v / brake_time
+    publish_replans_every: 1  # MPC: every re-plan on /gran/plan (0: only the first plan)
     box_guard: true        # keep |v_N| and the workspace satisfiable (exact box kinematics)
     target: ""             # plan at start-up toward this target ('' : wait for a goal)

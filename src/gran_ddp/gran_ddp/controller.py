@@ -59,6 +59,8 @@ class ClosedLoopController:
         self.end_step = -1            # last step with a planned command
         self.commanded: set[int] = set()
         self.replans: list[ReplanInfo] = []
+        # the newest MPC re-plan and its start step (ddp_node publishes it on /gran/plan)
+        self.last_replan: tuple[ILQRResult, int] | None = None
 
     def _make_guard(self) -> BoxGuard | None:
         if not self.use_guard:
@@ -103,6 +105,7 @@ class ClosedLoopController:
         self.end_step = start_step + result.horizon - 1
         self.commanded.clear()
         self.replans.clear()
+        self.last_replan = None
 
     def disengage(self) -> None:
         self.executor.clear_plan()
@@ -160,7 +163,7 @@ class ClosedLoopController:
         u = cmd.u.copy()
         u[0] = res.a
         self.executor.last_u = u.copy()  # what was applied (MPC's previous control)
-        return replace(cmd, u=u, clipped=True,
+        return replace(cmd, u=u, clipped=True, guarded=True,
                        reason=f"box guard ({res.active}): {float(cmd.u[0]):.3f} -> "
                               f"{res.a:.3f} m/s^2")
 
@@ -194,6 +197,7 @@ class ClosedLoopController:
             self.end_step = end
             self.replans.append(ReplanInfo(step, result.iterations, result.cost,
                                            time.perf_counter() - t0))
+            self.last_replan = (result, step)
             return
         U0 = self.executor.warm_start(step, remaining)
         t0 = time.perf_counter()
@@ -207,3 +211,4 @@ class ClosedLoopController:
         self.end_step = end
         self.replans.append(ReplanInfo(step, result.iterations, result.cost,
                                        time.perf_counter() - t0))
+        self.last_replan = (result, step)

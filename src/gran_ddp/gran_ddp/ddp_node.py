@@ -52,6 +52,8 @@ SPECS = [
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
+    ParamSpec("publish_replans_every", 1, "MPC: publish every this many-th re-plan on "
+              "/gran/plan (and the last ones; 0: only the first plan)", 0, 100_000),
     ParamSpec("box_guard", True, "project every planned command onto the accelerations that "
               "keep the final box speed and the workspace bounds satisfiable on the exact box "
               "kinematics (gran_ddp.box_guard)"),
@@ -111,6 +113,7 @@ def main(args: list[str] | None = None) -> int:
             self.pub_plan = self.create_publisher(Plan, topics.PLAN, qos(topics.PLAN))
             self.last_state_time = None
             self.last_step = -1
+            self.target_name: str | None = None  # of the installed plan
             loop_group = MutuallyExclusiveCallbackGroup()  # states + watchdog, never blocked
             plan_group = MutuallyExclusiveCallbackGroup()  # one plan at a time
             self.create_subscription(SubspaceState, topics.SUBSPACE_STATE,
@@ -187,6 +190,7 @@ def main(args: list[str] | None = None) -> int:
                            cfg.u_max, step_to_ns(model.history, model.dt))
             self.pub_plan.publish(msg)
             self.last_plan_msg = msg
+            self.target_name = target.name
             why = (f"planned toward {target.name}: {result.iterations} iterations, cost "
                    f"{result.cost_history[0]:.4g} -> {result.cost:.4g} ({result.termination}) "
                    f"in {time.perf_counter() - t0:.2f} s; mode {mode}")
@@ -246,14 +250,34 @@ def main(args: list[str] | None = None) -> int:
                 cmd = self.ctrl.command(step)
                 if cmd.source == "safe":
                     self.warn(f"safe command for step {step}: {cmd.reason}")
-                elif cmd.reason:  # the box guard moved it
+                elif cmd.guarded:
                     self.get_logger().info(f"step {step}: {cmd.reason}")
                 self.publish(cmd)
                 # the wait for the next state starts now, not before a (slow) MPC re-plan
                 self.last_state_time = time.monotonic()
+                self.publish_replan(step)
                 if step == self.ctrl.end_step:
                     self.get_logger().info(f"plan executed up to step {step}; box guard "
                                            f"acted {dict(self.ctrl.guard_counts)}")
+
+        def publish_replan(self, step: int) -> None:
+            """Publish the MPC re-plan made for `step` (after its command) on /gran/plan, so
+            that bags hold every plan in effect (the evaluation's C and tracking errors use
+            the newest plan covering a frame)."""
+            last = self.ctrl.last_replan
+            if last is None or last[1] != step or self.target_name is None:
+                return
+            result, start = last
+            every = self.p["publish_replans_every"]
+            if every == 0:
+                return
+            # the re-plans of the installed plan numbered by steps since its start; the last
+            # two (horizon <= 2) always, so the newest covering the final frame is in the bag
+            if (start - self.ctrl.start_step) % every and start + 1 < self.ctrl.end_step:
+                return
+            self.pub_plan.publish(plan_msg(result, self.ctrl.layout, start, self.target_name,
+                                           self.model.model_id, self.cfg.u_max,
+                                           step_to_ns(start, self.model.dt)))
 
         def publish(self, cmd) -> None:
             plan = self.ctrl.executor.plan

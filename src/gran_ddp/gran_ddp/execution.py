@@ -50,7 +50,8 @@ class Command:
     clipped: bool  # True if clipping to the bounds changed the command
     step: int
     source: str  # "plan" or "safe"
-    reason: str = ""  # why the safe command was used
+    reason: str = ""  # why the safe command was used, or how the box guard moved it
+    guarded: bool = False  # the box guard (gran_ddp.box_guard) moved u
 
 
 @dataclass(frozen=True)
