@@ -79,6 +79,13 @@ class GranularSystem:
     call per rollout, no Python per step), line-search rollouts (:meth:`rollout_policy`) and
     Jacobians. None (default): when the model has one; True: required; False: the reference
     path through ``predict_reduced`` (the baseline of bench/bench_ddp.py).
+
+    ``rollout_backend``: what evaluates the forward-only calls (:meth:`step`, :meth:`rollout`,
+    :meth:`rollout_policy`) on the fast path: ``"numpy"``, the model's ``numpy_path(dtype)``
+    (gran_model.gnn_numpy.NumpyGNS: the same network as a fixed sequence of NumPy calls,
+    float64 states), or ``"torch"``, the fast path itself. None (default): numpy where the
+    model has ``numpy_path`` and the fast path is on (measured faster side by side,
+    bench/bench_model.py and bench/bench_rti_backends.py), else torch. Jacobians are torch.
     """
 
     control_dim = 1
@@ -91,6 +98,7 @@ class GranularSystem:
         device: str | torch.device | None = None,
         jacobian_method: str = "auto",
         fast: bool | None = None,
+        rollout_backend: str | None = None,
     ) -> None:
         for attr in ("history", "num_modes", "dt", "predict_reduced"):
             if not hasattr(model, attr):
@@ -120,6 +128,18 @@ class GranularSystem:
                                  f"{type(model).__name__} has none")
             if builder is not None:
                 self.fast = builder(self.dtype)
+        if rollout_backend not in (None, "numpy", "torch"):
+            raise ValueError(f"rollout_backend must be 'numpy', 'torch' or None, got "
+                             f"{rollout_backend!r}")
+        self.forward = None  # the NumPy forward path (step, rollout, rollout_policy)
+        numpy_builder = getattr(model, "numpy_path", None)
+        if rollout_backend != "torch" and self.fast is not None and numpy_builder is not None:
+            self.forward = numpy_builder(np.float64 if self.dtype == torch.float64
+                                         else np.float32)
+        if rollout_backend == "numpy" and self.forward is None:
+            raise ValueError(f"rollout_backend='numpy' needs the fast path and a model with "
+                             f"numpy_path(); {type(model).__name__} has "
+                             f"{'no numpy_path()' if numpy_builder is None else 'fast off'}")
 
     # ---------------------------------------------------------------- structure
     def _constant_blocks(self) -> tuple[np.ndarray, np.ndarray]:
@@ -175,6 +195,8 @@ class GranularSystem:
     def step(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Batched transition: ``X`` [B, n], ``U`` [B, 1] -> [B, n] (float64 numpy)."""
         X, U = self._check(X, U)
+        if self.forward is not None:
+            return self.forward.step(X, U[:, 0])
         if self.fast is not None:
             return self.fast.step(X, U[:, 0]).cpu().numpy().astype(np.float64)
         with torch.no_grad():
@@ -192,6 +214,9 @@ class GranularSystem:
     def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """States [N+1, n] from ``x0`` [n] and controls ``U`` [N, 1]."""
         U = np.asarray(U, dtype=np.float64).reshape(-1, 1)
+        if self.forward is not None:
+            return self.forward.rollout(np.asarray(x0, dtype=np.float64).reshape(1, -1),
+                                        U.reshape(1, -1))[0]
         if self.fast is not None:
             x0 = np.asarray(x0, dtype=np.float64).reshape(1, self.state_dim)
             X = self.fast.rollout(x0, U.reshape(1, -1))[0]
@@ -219,6 +244,8 @@ class GranularSystem:
             return None
         lo = -np.inf if lower is None else float(np.asarray(lower).reshape(-1)[0])
         hi = np.inf if upper is None else float(np.asarray(upper).reshape(-1)[0])
+        if self.forward is not None:
+            return self.forward.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi)
         return self.fast.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi)
 
     # ---------------------------------------------------------------- Jacobians

@@ -140,3 +140,35 @@ def test_ilqr_through_granular_system_reaches_goal_and_matches_reference():
     ref = solve_reference(sys, cost, x0, np.zeros((12, 1)), o)
     np.testing.assert_allclose(res.U, ref.U, atol=1e-9)
     np.testing.assert_allclose(res.K, ref.K, atol=1e-9)
+
+
+def test_rollout_backends_numpy_and_torch_agree(tmp_path):
+    """The default forward path of a LearnedModel is gran_model's NumPy one; it gives the
+    torch fast path's steps, rollouts and line-search rollouts (float32 layers)."""
+    from gran_model.model_io import load_model
+    from tiny_model import make_tiny_model_dir
+
+    model = load_model(make_tiny_model_dir(tmp_path / "m"))
+    sys_np, sys_t = GranularSystem(model), GranularSystem(model, rollout_backend="torch")
+    assert sys_np.forward is not None and sys_t.forward is None
+    L = sys_np.layout
+    rng = np.random.default_rng(0)
+    z = np.repeat(1e-2 * rng.standard_normal((1, L.num_modes, 2)), L.num_frames, 0)
+    x0 = L.stack(z, np.tile([0.5, 0.0], (L.num_frames, 1)))
+    U = 3.0 * np.sin(np.linspace(0.0, 6.0, 30))[:, None]
+    X_t = sys_t.rollout(x0, U)
+    scale = np.abs(X_t - x0).max()
+    np.testing.assert_allclose(sys_np.rollout(x0, U), X_t, rtol=0, atol=1e-4 * scale)
+    np.testing.assert_allclose(sys_np.step(X_t[:-1], U), sys_t.step(X_t[:-1], U), rtol=0,
+                               atol=1e-4 * scale)
+    k = np.full((30, 1), 0.5)
+    K = 1e-2 * rng.standard_normal((30, 1, L.n))
+    out_np = sys_np.rollout_policy(X_t, U, k, K, np.array([1.0, 0.0]), -2.0, 2.0)
+    out_t = sys_t.rollout_policy(X_t, U, k, K, np.array([1.0, 0.0]), -2.0, 2.0)
+    np.testing.assert_allclose(out_np[0], out_t[0], rtol=0, atol=1e-4 * scale)
+    np.testing.assert_allclose(out_np[1], out_t[1], rtol=0, atol=1e-4)
+    assert GranularSystem(model, fast=False).forward is None  # the reference baseline
+    with pytest.raises(ValueError, match="rollout_backend must be"):
+        GranularSystem(model, rollout_backend="jax")
+    with pytest.raises(ValueError, match="numpy_path"):
+        GranularSystem(LinearStandIn(num_modes=M, history=C), rollout_backend="numpy")

@@ -61,7 +61,7 @@ class LearnedModel(nn.Module):
         self.metadata = dict(metadata or {})
         self.model_id = model_id
         self._transition: StackedTransition | None = None
-        self._fast: dict[tuple[torch.dtype, bool], Any] = {}
+        self._fast: dict[tuple[Any, Any], Any] = {}
 
     # ------------------------------------------------------------------ properties
     @property
@@ -123,6 +123,19 @@ class LearnedModel(nn.Module):
         if key not in self._fast:
             self._fast[key] = FastGNS(self.gns, self.box_particles, dtype=key[0],
                                       script=key[1])
+        return self._fast[key]
+
+    def numpy_path(self, dtype: Any = None) -> Any:
+        """The NumPy forward path (gran_model.gnn_numpy.NumpyGNS: step, rollout,
+        rollout_policy; float64 states, layers in ``dtype``, default float32 for a float32
+        model, else float64), built once per dtype like :meth:`fast_path`."""
+        from gran_model.gnn_numpy import NumpyGNS
+
+        dt = np.dtype(dtype if dtype is not None else
+                      (np.float32 if self.dtype == torch.float32 else np.float64))
+        key = ("numpy", dt.name)
+        if key not in self._fast:
+            self._fast[key] = NumpyGNS(self.gns, self.box_particles, dtype=dt)
         return self._fast[key]
 
     # ------------------------------------------------------------------ prediction

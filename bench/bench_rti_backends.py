@@ -1,0 +1,163 @@
+"""Forward backends of GranularSystem side by side: torch fast path vs the NumPy path.
+
+One process, the same model and inputs, the two backends interleaved (so that the load of a
+shared machine drifts over both alike):
+
+1. model steps: one step at batch 1 and 4 (``FastGNS.step``, TorchScript, vs
+   ``NumpyGNS.step``), a 90-step open-loop rollout at batch 1, and the line-search rollout of
+   4 step sizes over the horizon (``rollout_policy``, what an RTI tick's forward phase calls);
+2. real-time iteration: a plan of ``--target`` (PlannerConfig(horizon, max_iterations)),
+   then ``--ticks`` RTI ticks per backend (``RealTimeIteration`` on
+   ``GranularSystem(model, rollout_backend=...)``, the MPC cost of the controller), each from
+   its own predicted next state plus the same small noise; the mean tick breakdown
+   (``rti.last_timings``: derivatives, backward, forward, jacobians, total).
+
+Usage::
+
+    PYTHONPATH=src/gran_common:src/gran_model:src/gran_ddp python bench/bench_rti_backends.py \\
+        --model models/reference [--json out.json]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, os.environ.get("GRAN_THREADS", "1"))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+import timeit  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+BACKENDS = ("torch", "numpy")
+
+
+def _per_call(fn, number: int, repeat: int) -> float:  # noqa: ANN001
+    """Best of ``repeat`` means over ``number`` calls [s]."""
+    return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
+
+
+def model_steps(model, repeat: int) -> dict[str, float]:  # noqa: ANN001
+    """Step and rollout times [ms] of both backends on the same inputs."""
+    fast, nump = model.fast_path(), model.numpy_path()
+    C, m, n = model.history, model.num_modes, model.state_dim
+    rng = np.random.default_rng(0)
+    z = np.repeat(1e-2 * rng.standard_normal((1, m, 2)), C + 1, axis=0)
+    X0 = model.transition.stacked_state(z, np.tile([0.5, 0.0], (C + 1, 1)))
+    X0 = X0.double().numpy().reshape(1, n)
+    T = 90
+    U = 4.0 * np.sin(2 * np.pi * 1.5 * np.arange(T) / 60.0)
+    out: dict[str, float] = {}
+    for B in (1, 4):
+        X, u = np.repeat(X0, B, 0), np.full(B, 0.3)
+        Xt, ut = torch.as_tensor(X, dtype=model.dtype), torch.as_tensor(u, dtype=model.dtype)
+        with torch.no_grad():
+            out[f"step_b{B}_ms_torch"] = 1e3 * _per_call(
+                lambda Xt=Xt, ut=ut: fast.scripted.step(Xt, ut), 200, repeat)
+        out[f"step_b{B}_ms_numpy"] = 1e3 * _per_call(lambda X=X, u=u: nump.step(X, u), 200,
+                                                     repeat)
+    Ut = torch.as_tensor(U[None], dtype=model.dtype)
+    X0t = torch.as_tensor(X0, dtype=model.dtype)
+    out["rollout90_b1_ms_torch"] = 1e3 * _per_call(lambda: fast.rollout(X0t, Ut), 3, repeat)
+    out["rollout90_b1_ms_numpy"] = 1e3 * _per_call(lambda: nump.rollout(X0, U[None]), 3,
+                                                   repeat)
+    Xb = nump.rollout(X0, U[None])[0]
+    k = np.full((T, 1), 0.1)
+    K = 1e-3 * rng.standard_normal((T, 1, n))
+    a = np.array([1.0, 0.5, 0.25, 0.0])
+    for name, f in (("torch", fast), ("numpy", nump)):
+        out[f"policy90_b4_ms_{name}"] = 1e3 * _per_call(
+            lambda f=f: f.rollout_policy(Xb, U[:, None], k, K, a, -8.0, 8.0), 3, repeat)
+    return out
+
+
+def rti_ticks(model, args) -> dict[str, dict[str, float]]:  # noqa: ANN001
+    """Mean RTI tick breakdown [ms] per backend after one plan of the target."""
+    from gran_ddp.granular_system import GranularSystem
+    from gran_ddp.ilqr import ILQROptions
+    from gran_ddp.planner import PlannerConfig, mpc_cost_factory, plan
+    from gran_ddp.rti import RealTimeIteration
+    from gran_ddp.targets import load_target
+
+    target = load_target(args.target)
+    cfg = PlannerConfig(horizon=args.horizon, max_iterations=args.max_iterations)
+    t0 = time.perf_counter()
+    res, _, _ = plan(model, target, cfg)
+    plan_s = time.perf_counter() - t0
+    rtis = {b: RealTimeIteration(GranularSystem(model, rollout_backend=b),
+                                 mpc_cost_factory(model, target, cfg, res),
+                                 ILQROptions(u_lower=-cfg.u_max, u_upper=cfg.u_max))
+            for b in BACKENDS}
+    rng = np.random.default_rng(1)
+    parts = {b: {} for b in BACKENDS}
+    for phase in ("warm-up", "timed"):
+        ticks = 2 if phase == "warm-up" else args.ticks
+        state = {b: (res.X[1], res.U[0]) for b in BACKENDS}
+        for b in BACKENDS:
+            rtis[b].reset(res, 0)
+        for s in range(1, ticks + 1):
+            noise = 1e-4 * rng.standard_normal(res.X.shape[1])
+            order = BACKENDS if s % 2 else BACKENDS[::-1]
+            for b in order:
+                x, u_prev = state[b]
+                r = rtis[b].tick(s, x + noise, u_prev)
+                state[b] = (r.X[1], r.U[0])
+                if phase == "timed":
+                    for key, v in rtis[b].last_timings.items():
+                        parts[b][key] = parts[b].get(key, 0.0) + 1e3 * v / ticks
+    parts["plan"] = {"seconds": plan_s, "cost": float(res.cost), "horizon": res.horizon}
+    return parts
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="models/reference")
+    p.add_argument("--target", default="example1")
+    p.add_argument("--horizon", type=int, default=90)
+    p.add_argument("--max-iterations", type=int, default=10)
+    p.add_argument("--ticks", type=int, default=10)
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--threads", type=int, default=None, help="torch/BLAS threads")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    from gran_common.threads import apply_thread_policy
+    from gran_model.model_io import load_model
+
+    policy = apply_thread_policy(args.threads)
+    model = load_model(args.model)
+    out: dict = {"model": args.model, "config": model.config.to_dict(),
+                 "threads": policy.threads, "load_average": os.getloadavg()[0]}
+    out["steps"] = model_steps(model, args.repeat)
+    out["rti"] = rti_ticks(model, args)
+    out["load_average_end"] = os.getloadavg()[0]
+    c = model.config
+    print(f"forward backends, model {args.model} (latent {c.latent}, hidden {c.mlp_hidden}, "
+          f"mp_steps {c.mp_steps}), threads {policy.threads}, load average "
+          f"{out['load_average']:.2f} -> {out['load_average_end']:.2f}, CPU")
+    st = out["steps"]
+    print(f"{'':34s} {'torch':>9s} {'numpy':>9s} {'ratio':>7s}")
+    for key, name in (("step_b1_ms", "one step, batch 1 [ms]"),
+                      ("step_b4_ms", "one step, batch 4 [ms]"),
+                      ("rollout90_b1_ms", "rollout 90 steps, batch 1 [ms]"),
+                      ("policy90_b4_ms", "line-search rollout 90 x 4 [ms]")):
+        t, n = st[f"{key}_torch"], st[f"{key}_numpy"]
+        print(f"{name:34s} {t:9.3f} {n:9.3f} {t / n:6.2f}x")
+    pl = out["rti"]["plan"]
+    print(f"RTI ticks after a plan of {args.target} ({pl['seconds']:.2f} s, horizon "
+          f"{pl['horizon']}), mean of {args.ticks} [ms]:")
+    for key in out["rti"]["torch"]:
+        t, n = out["rti"]["torch"][key], out["rti"]["numpy"][key]
+        print(f"  {key:32s} {t:9.2f} {n:9.2f} {t / n:6.2f}x")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
