@@ -6,6 +6,8 @@ Measures (median of --repeat runs):
   together;
 * the Jacobians (A [90, n, n], Bu [90, n, 1]) over a 90-step horizon, one batched call,
   float32 and float64;
+* one step (batch 1 and 4) and the rollouts of the fused torch path (gran_model.gnn_fast)
+  and of the NumPy path (gran_model.gnn_numpy) beside the reference, same inputs;
 * training throughput (samples/s: forward + backward + Adam step, batch --batch with noise).
 With --sim it also imports gran_sim lazily and times one default simulator episode in the
 same run (reset + F-1 steps; and per episode with 16 episodes per kernel launch) for the
@@ -136,6 +138,20 @@ def main(argv: list[str] | None = None) -> int:
         res["step_ms_reference"] = 1e3 * per_call(lambda: model.transition.step(x1, U[:1]))
         res["step_ms_fast_eager"] = 1e3 * per_call(lambda: eager.kernel.step(x1, u1))
         res["step_ms_fast"] = 1e3 * per_call(lambda: fast.scripted.step(x1, u1))
+    # ---- the NumPy path (gran_model.gnn_numpy; float64 states, float32 layers)
+    nump = model.numpy_path()
+    x1n, u1n = x1.double().numpy(), u1.double().numpy()
+    x4, u4 = x1.repeat(4, 1), u1.repeat(4)
+    x4n, u4n = x4.double().numpy(), u4.double().numpy()
+    with torch.no_grad():
+        res["step_ms_numpy"] = 1e3 * per_call(lambda: nump.step(x1n, u1n))
+        res["step_b4_ms_fast"] = 1e3 * per_call(lambda: fast.scripted.step(x4, u4))
+        res["step_b4_ms_numpy"] = 1e3 * per_call(lambda: nump.step(x4n, u4n))
+    X0n, Un = X0.double().numpy()[None], U[:, 0].double().numpy()[None]
+    res["rollout_s_numpy"] = _median_time(lambda: nump.rollout(X0n, Un), a.repeat)
+    XBn, UBn = XB.double().numpy(), UB[..., 0].double().numpy()
+    res["rollout_batched_per_episode_s_numpy"] = _median_time(
+        lambda: nump.rollout(XBn, UBn), a.repeat) / B
     res["jacobians_s_fast"] = _median_time(lambda: fast.jacobians(Xs, U), a.repeat)
     res["jacobians_s_fast_vmap"] = _median_time(lambda: fast.jacobians(Xs, U, "vmap"),
                                                 a.repeat)
@@ -195,20 +211,30 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in res.items():
         if k != "config":
             print(f"{k:28s} {v:.4g}" if isinstance(v, float) else f"{k:28s} {v}")
-    print(f"\nreference vs fast path (same run, load average {res['load_average']:.2f}; GPU: "
+    print(f"\nreference vs fast path vs NumPy path (same run, load average "
+          f"{res['load_average']:.2f}; GPU: "
           f"{'available' if res['gpu'] else 'none available, CPU only'})")
-    rows = [("one step, batch 1 [ms]", res["step_ms_reference"], res["step_ms_fast"], 0.2),
+    print(f"  {'':38s} {'reference':>10s} {'fast':>10s} {'numpy':>10s} {'ref/best':>8s}")
+    nan = float("nan")
+    rows = [("one step, batch 1 [ms]", res["step_ms_reference"], res["step_ms_fast"],
+             res["step_ms_numpy"], 0.2),
+            ("one step, batch 4 [ms]", nan, res["step_b4_ms_fast"], res["step_b4_ms_numpy"],
+             None),
             ("Jacobians over the horizon [s]", res["jacobians_float32_s"],
-             res["jacobians_s_fast"], 0.05),
-            ("rollout, batch 1 [s]", res["rollout_stacked_s"], res["rollout_s_fast"], None),
+             res["jacobians_s_fast"], nan, 0.05),
+            ("rollout, batch 1 [s]", res["rollout_stacked_s"], res["rollout_s_fast"],
+             res["rollout_s_numpy"], None),
             (f"rollout per episode, batch {B} [s]", res["rollout_batched_per_episode_s"],
-             res["rollout_batched_per_episode_s_fast"], None),
-            (f"rollout per episode, batch {BB} [s]", float("nan"),
-             res["rollout_big_batch_per_episode_s_fast"], None)]
-    for name, ref, new, target in rows:
+             res["rollout_batched_per_episode_s_fast"],
+             res["rollout_batched_per_episode_s_numpy"], None),
+            (f"rollout per episode, batch {BB} [s]", nan,
+             res["rollout_big_batch_per_episode_s_fast"], nan, None)]
+    for name, ref, new, new_np, target in rows:
+        best = min(new, new_np) if new_np == new_np else new
         verdict = "" if target is None else f"target <= {target}: " + (
-            "met" if new <= target else "NOT met")
-        print(f"  {name:38s} {ref:10.4g} {new:10.4g} {ref / new:7.1f}x  {verdict}")
+            "met" if best <= target else "NOT met")
+        print(f"  {name:38s} {ref:10.4g} {new:10.4g} {new_np:10.4g} {ref / best:7.1f}x  "
+              f"{verdict}")
     if "sim_episode_s" in res:
         print(f"  simulator episode {res['sim_episode_s']:.3g} s, batched "
               f"{res['sim_batched_per_episode_s']:.3g} s per episode; fast rollout speed-up "

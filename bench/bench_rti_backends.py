@@ -4,8 +4,9 @@ One process, the same model and inputs, the two backends interleaved (so that th
 shared machine drifts over both alike):
 
 1. model steps: one step at batch 1 and 4 (``FastGNS.step``, TorchScript, vs
-   ``NumpyGNS.step``), a 90-step open-loop rollout at batch 1, and the line-search rollout of
-   4 step sizes over the horizon (``rollout_policy``, what an RTI tick's forward phase calls);
+   ``NumpyGNS.step``), 90-step open-loop rollouts at batch 1 and 64, and the line-search
+   rollout of 4 step sizes over the horizon (``rollout_policy``, what an RTI tick's forward
+   phase calls); best of ``--rounds`` interleaved rounds;
 2. real-time iteration: a plan of ``--target`` (PlannerConfig(horizon, max_iterations)),
    then ``--ticks`` RTI ticks per backend (``RealTimeIteration`` on
    ``GranularSystem(model, rollout_backend=...)``, the MPC cost of the controller), each from
@@ -29,7 +30,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
-import timeit  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -37,13 +37,22 @@ import torch  # noqa: E402
 BACKENDS = ("torch", "numpy")
 
 
-def _per_call(fn, number: int, repeat: int) -> float:  # noqa: ANN001
-    """Best of ``repeat`` means over ``number`` calls [s]."""
-    return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
+def _side_by_side(fns: dict[str, object], number: int, rounds: int) -> dict[str, float]:
+    """Per-call time [s] of each function: ``rounds`` rounds, each timing ``number`` calls of
+    every function in turn (order alternating), best round per function."""
+    best = {k: float("inf") for k in fns}
+    names = list(fns)
+    for r in range(rounds):
+        for k in (names if r % 2 == 0 else names[::-1]):
+            t0 = time.perf_counter()
+            for _ in range(number):
+                fns[k]()
+            best[k] = min(best[k], (time.perf_counter() - t0) / number)
+    return best
 
 
-def model_steps(model, repeat: int) -> dict[str, float]:  # noqa: ANN001
-    """Step and rollout times [ms] of both backends on the same inputs."""
+def model_steps(model, rounds: int) -> dict[str, float]:  # noqa: ANN001
+    """Step and rollout times [ms] of both backends on the same inputs, interleaved."""
     fast, nump = model.fast_path(), model.numpy_path()
     C, m, n = model.history, model.num_modes, model.state_dim
     rng = np.random.default_rng(0)
@@ -52,27 +61,29 @@ def model_steps(model, repeat: int) -> dict[str, float]:  # noqa: ANN001
     X0 = X0.double().numpy().reshape(1, n)
     T = 90
     U = 4.0 * np.sin(2 * np.pi * 1.5 * np.arange(T) / 60.0)
+    tt = {}  # torch inputs in the model dtype
     out: dict[str, float] = {}
     for B in (1, 4):
         X, u = np.repeat(X0, B, 0), np.full(B, 0.3)
-        Xt, ut = torch.as_tensor(X, dtype=model.dtype), torch.as_tensor(u, dtype=model.dtype)
+        tt[B] = (torch.as_tensor(X, dtype=model.dtype), torch.as_tensor(u, dtype=model.dtype))
         with torch.no_grad():
-            out[f"step_b{B}_ms_torch"] = 1e3 * _per_call(
-                lambda Xt=Xt, ut=ut: fast.scripted.step(Xt, ut), 200, repeat)
-        out[f"step_b{B}_ms_numpy"] = 1e3 * _per_call(lambda X=X, u=u: nump.step(X, u), 200,
-                                                     repeat)
-    Ut = torch.as_tensor(U[None], dtype=model.dtype)
-    X0t = torch.as_tensor(X0, dtype=model.dtype)
-    out["rollout90_b1_ms_torch"] = 1e3 * _per_call(lambda: fast.rollout(X0t, Ut), 3, repeat)
-    out["rollout90_b1_ms_numpy"] = 1e3 * _per_call(lambda: nump.rollout(X0, U[None]), 3,
-                                                   repeat)
+            r = _side_by_side({"torch": lambda B=B: fast.scripted.step(*tt[B]),
+                               "numpy": lambda X=X, u=u: nump.step(X, u)}, 50, rounds)
+        out.update({f"step_b{B}_ms_{k}": 1e3 * v for k, v in r.items()})
+    for B in (1, 64):
+        XB, UB = np.repeat(X0, B, 0), np.repeat(U[None], B, 0)
+        XBt, UBt = torch.as_tensor(XB, dtype=model.dtype), torch.as_tensor(UB, dtype=model.dtype)
+        r = _side_by_side({"torch": lambda XBt=XBt, UBt=UBt: fast.rollout(XBt, UBt),
+                           "numpy": lambda XB=XB, UB=UB: nump.rollout(XB, UB)}, 1,
+                          max(3, rounds // 2))
+        out.update({f"rollout90_b{B}_ms_{k}": 1e3 * v for k, v in r.items()})
     Xb = nump.rollout(X0, U[None])[0]
     k = np.full((T, 1), 0.1)
     K = 1e-3 * rng.standard_normal((T, 1, n))
     a = np.array([1.0, 0.5, 0.25, 0.0])
-    for name, f in (("torch", fast), ("numpy", nump)):
-        out[f"policy90_b4_ms_{name}"] = 1e3 * _per_call(
-            lambda f=f: f.rollout_policy(Xb, U[:, None], k, K, a, -8.0, 8.0), 3, repeat)
+    r = _side_by_side({name: (lambda f=f: f.rollout_policy(Xb, U[:, None], k, K, a, -8.0, 8.0))
+                       for name, f in (("torch", fast), ("numpy", nump))}, 1, rounds)
+    out.update({f"policy90_b4_ms_{k}": 1e3 * v for k, v in r.items()})
     return out
 
 
@@ -121,7 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--horizon", type=int, default=90)
     p.add_argument("--max-iterations", type=int, default=10)
     p.add_argument("--ticks", type=int, default=10)
-    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=10, help="interleaved timing rounds")
     p.add_argument("--threads", type=int, default=None, help="torch/BLAS threads")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -132,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
     model = load_model(args.model)
     out: dict = {"model": args.model, "config": model.config.to_dict(),
                  "threads": policy.threads, "load_average": os.getloadavg()[0]}
-    out["steps"] = model_steps(model, args.repeat)
+    out["steps"] = model_steps(model, args.rounds)
     out["rti"] = rti_ticks(model, args)
     out["load_average_end"] = os.getloadavg()[0]
     c = model.config
@@ -144,6 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
     for key, name in (("step_b1_ms", "one step, batch 1 [ms]"),
                       ("step_b4_ms", "one step, batch 4 [ms]"),
                       ("rollout90_b1_ms", "rollout 90 steps, batch 1 [ms]"),
+                      ("rollout90_b64_ms", "rollout 90 steps, batch 64 [ms]"),
                       ("policy90_b4_ms", "line-search rollout 90 x 4 [ms]")):
         t, n = st[f"{key}_torch"], st[f"{key}_numpy"]
         print(f"{name:34s} {t:9.3f} {n:9.3f} {t / n:6.2f}x")

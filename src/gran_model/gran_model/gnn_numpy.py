@@ -4,42 +4,46 @@ At the planner's sizes (16 graph nodes, latent 32-64, batch 1-4) a torch op cost
 dispatch than in arithmetic, even TorchScripted (gran_model.gnn_fast). This module evaluates
 the same function as :class:`gran_model.gnn_fast.FastGNS` (and so as the reference
 :class:`gran_model.gnn.GNS`) with a short, fixed sequence of NumPy calls on preallocated
-buffers: every product is one BLAS call and every elementwise op runs in place over a
-contiguous array. Forward only: the Jacobians stay in torch.
+buffers: every product is one 2-D BLAS call and every elementwise op runs in place over a
+contiguous array (about 100 calls per step for 2 message-passing steps of 2-layer MLPs).
+Forward only: the Jacobians stay in torch. At latent 64 and batch 4 a step is mostly
+arithmetic (about 60 MFLOP), so the gain over torch shrinks with size and batch
+(bench/bench_rti_backends.py measures both side by side).
 
 Packing (from gran_model.gnn_fast's float64 kernel, folded further once, in float64):
 
 - layout: feature-major, node arrays ``[features, B, N]`` and edge arrays ``[features, B, E]``
   (as 2-D ``[features, B N]``), so that an MLP layer is one product ``W [out, in] @ x`` and
-  every elementwise op, including the per-feature gain and the per-column LayerNorm scale, is
-  one contiguous pass. Graph gathers and sums are one product with a constant matrix (entries
-  +-1, 0, exact like the reference's indexing and subtraction): edge terms
-  ``x [F B, N] @ D [N, E]``, the sum over senders ``e [L B, E] @ incidence^T [E, N]``. The
-  edges into reduced particles come first: the last message-passing step updates only those
-  and the reduced nodes (all that the decoder reads), on leading column blocks;
+  every elementwise op is one contiguous pass. Graph gathers and sums are products with
+  constant 0/1 matrices (exact, like the reference's indexing): ``x [F B, N] @ D [N, E]`` for
+  the edges, ``e [L B, E] @ incidence^T [E, N]`` for the sum over senders. The edges into
+  reduced particles come first: the last message-passing step updates only those (all that
+  the reduced nodes, and so the decoder, read);
 - biases: each activation carries an extra row that is 1 before the activation (act(1) after
   it); the next weight matrix holds the bias (divided by act(1)) in that column. The node
   stream is ``[1, in-degree, v, agg]``, so the node MLP's first layer is one product;
 - first edge-MLP layer per node (as gnn_fast): ``W [e_ij, v_i, v_j] = W_e e_ij + (W_r v)_i +
-  (W_s v)_j`` with ``W_r v``, ``W_s v`` computed per node and gathered; the edge encoder's
-  ``W [d_ij, |d_ij|] + b`` is one product on the gathered ``[d, 1, |d|]``;
+  (W_s v)_j``, ``[W_r; W_s] v`` one product per node, gathered onto the edges by BLAS
+  accumulation (``beta = 1``); the edge encoder's ``W [d_ij, |d_ij|] + b`` is one product on
+  the gathered ``[d, 1, |d|]``;
 - LayerNorm: centring and the 1/sqrt(L) of the variance are folded into the layer before;
-  the LayerNorm shift of the edge stream is folded into its consumers (the next edge layer's
-  bias, and through the in-degree row, the sum over senders), so an edge LayerNorm with its
-  residual is a row-sum of squares and three passes;
-- input: ``[X, u, 1] @ M_in`` gives the normalised node features and globals (differences and
-  normalisation folded, float64); a per-node product with the shared first node-encoder
-  weights (and the identity on the positions), one product for the globals;
-- output: the decoder's last linear layer, the de-normalisation of the accelerations, the
-  history shift and the box integrator are one float64 product ``[X, u, 1, h_dec] @ M_out``
-  that writes ``[u, X_next]`` straight into the next row of the trajectory buffer (the control
-  becomes the next "previous control" of the line search's augmented state).
+  the LayerNorm shifts are folded into the consumers of the streams (biases of the next
+  layers; through the in-degree row, the sum over senders), so a LayerNorm with its residual
+  is a column sum of squares and three passes;
+- input: ``[X, u, 1] @ M_feat`` gives the normalised node features (differences and
+  normalisation folded, float64), a product with the shared first node-encoder weights (and
+  the identity on the positions), one product for the globals and per-node constants;
+- output: the de-normalisation of the accelerations, the history shift and the box
+  integrator are one float64 product ``[X, u, 1, a] @ M_out`` that writes ``[u, X_next]``
+  straight into the next row of the trajectory buffer (the control becomes the next
+  "previous control" of the line search's augmented state).
 
 The state path (inputs, outputs, the policy) is float64; the layers between them run in
-``dtype`` (float32 default: faster, bench/bench_model.py). float64 reproduces the reference's
-function to rounding (tests: 1e-10); float32 stays within 1e-5 of it. Works for any GNSConfig
-(activation, latent, hidden width, layer counts including 0, message-passing steps including
-0, box-box edges, per-mode or shared types).
+``dtype`` (float32 default: faster). float64 reproduces the reference's function to rounding
+(tests: 1e-10); float32 stays within 1e-5 of it (and closer to the float64 reference than the
+float32 torch paths, whose states are float32). Works for any GNSConfig (activation, latent,
+hidden width, layer counts including 0, message-passing steps including 0, box-box edges,
+per-mode or shared types).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.linalg import blas
 from scipy.special import expit
 
 from gran_model.gnn import GNS
@@ -203,7 +208,8 @@ class NumpyGNS:
         M_in[: n + 1, : m * F + 7] = in_map * sc[None]
         M_in[n + 1, : m * F + 7] = off
         M_in[n + 1, m * F + 7] = 1.0
-        self.M_in = M_in
+        self.M_feat = np.ascontiguousarray(M_in[:, : m * F])  # [n+2, m F]
+        M_q = M_in[:, m * F:]  # [n+2, 8]: [q, 1]
         # ---- node encoder, first layer, per node [pre (H1), extra row, P_x, P_y]:
         #      feat_i @ W_z (reduced nodes) + [q, 1] @ W_q + const_i
         nl, ng, ns = _rest(k.node_rest, "node encoder")
@@ -224,8 +230,10 @@ class NumpyGNS:
         C_n = np.zeros((N, K))
         C_n[:, :H1] = const
         C_n[m:, H1 + a:] = _np(k.box_pos)
-        self.W_z, self.W_q, self.C_n, self.K_node, self.H1_node = W_z, W_q, C_n, K, H1 + a
-        self.node_gain, self.node_shift = (ng * np.sqrt(L)).astype(dt), ns.astype(dt)
+        self.W_z, self.C_n, self.K_node, self.H1_node = W_z, C_n, K, H1 + a
+        self.W_q = M_q @ W_q  # [n+2, K]: the globals' part, straight from [X, u, 1]
+        self.node_gain = (ng * np.sqrt(L)).astype(dt)
+        c_v = ns.copy()  # LayerNorm shifts of the node stream v, folded into its consumers
         # ---- edge encoder: [H1 (+1), 5] @ [d_x, d_y, 1e-6, 1, |d|] per edge
         el, eg, es = _rest(k.edge_rest, "edge encoder")
         self.edge_enc = _Chain(el, alpha, True, dt)
@@ -254,7 +262,9 @@ class NumpyGNS:
         D_rs = np.zeros((2 * N, E), dtype=dt)  # [W_r v; W_s v] per node -> per edge
         D_rs[recv, cols] = 1.0
         D_rs[N + send, cols] = 1.0
-        self.D_rs = D_rs
+        self.D_r, self.D_s = D_rs[:N], D_rs[N:]  # [N, E] each
+        self.D_r_last = np.ascontiguousarray(D_rs[:N, : self.E_last])
+        self.D_s_last = np.ascontiguousarray(D_rs[N:, : self.E_last])
         inc_T = np.zeros((E, N), dtype=dt)  # sum over the senders of each receiver
         inc_T[cols, recv] = 1.0
         self.inc_T = inc_T
@@ -272,7 +282,8 @@ class NumpyGNS:
             W_r = np.zeros((Hb + ae, 2 + L))
             W_s = np.zeros((Hb + ae, 2 + L))
             W_e = np.zeros((Hb + ae, L))
-            W_r[:Hb, 0] = b_e + w_e @ c_e
+            W_r[:Hb, 0] = b_e + w_e @ c_e + w_rs[:Hb] @ c_v
+            W_s[:Hb, 0] = w_rs[Hb:] @ c_v
             W_r[:Hb, 2:], W_s[:Hb, 2:], W_e[:Hb] = w_rs[:Hb], w_rs[Hb:], w_e
             if not bl:
                 P = _centre(Hb)
@@ -284,7 +295,7 @@ class NumpyGNS:
             nchain = _Chain(nl2, alpha, True, dt)
             an = nchain.aug
             W_n = np.zeros((Hb + an, 2 + 2 * L))
-            W_n[:Hb, 0], W_n[:Hb, 1] = b_n, w_n[:, L:] @ c_e
+            W_n[:Hb, 0], W_n[:Hb, 1] = b_n + w_n[:, :L] @ c_v, w_n[:, L:] @ c_e
             W_n[:Hb, 2:] = w_n
             if not nl2:
                 W_n[:Hb] = _centre(Hb) @ W_n[:Hb]
@@ -294,13 +305,14 @@ class NumpyGNS:
                 W_r=W_r.astype(dt), W_s=W_s.astype(dt), W_e=W_e.astype(dt),
                 W_n=W_n.astype(dt), echain=echain, nchain=nchain,
                 edge_gain=(bg * np.sqrt(L)).astype(dt),
-                node_gain=(ng2 * np.sqrt(L)).astype(dt), node_shift=ns2.astype(dt)))
+                node_gain=(ng2 * np.sqrt(L)).astype(dt)))
+            c_v = c_v + ns2
         # ---- decoder on the node stream [1, in-degree, v] of the reduced nodes
         lins = [(_np(lin.w), _np(lin.b)) for lin in k.decoder.lins]
         w0, b0 = lins[0]
         self.dec_chain = _Chain(lins[1:], alpha, False, dt)
         W0 = np.zeros((w0.shape[0] + self.dec_chain.aug, 2 + L))
-        W0[: w0.shape[0], 0], W0[: w0.shape[0], 2:] = b0, w0
+        W0[: w0.shape[0], 0], W0[: w0.shape[0], 2:] = b0 + w0 @ c_v, w0
         if self.dec_chain.aug:
             W0[w0.shape[0], 0] = 1.0
         self.dec_first = W0.astype(dt)
@@ -341,9 +353,7 @@ class NumpyGNS:
         SRC = TR[:, :, 1:]
         DST = TR[:, :, : n + 1]
         UCOL = TR[:, :, n + 1: n + 2]
-        ACC = _view(TR[:, :, n + 3:], (T + 1, B, self.m, 2)).transpose(0, 1, 3, 2)
-        if B == 1:
-            ACC = ACC[:, 0]  # [T+1, 2, m]: plain products at batch 1
+        ACC = _view(TR[:, :, n + 3:], (T + 1, B, self.m, 2)).transpose(0, 3, 1, 2)
         matmul, M_out, step = np.matmul, self.M_out, ws.step
         if policy is not None:
             Kp, cpol, lower, upper = policy
@@ -453,50 +463,30 @@ class NumpyGNS:
 
 
 class _LayerNorm:
-    """LayerNorm of a centred, 1/sqrt(L)-scaled z [L, R] (in place) into a stream [L, R]:
-    ``stream (+)= z g / sqrt(var + eps) (+ shift)``; the edge stream's shift is folded.
-    Gain and shift are held as full [L, R] arrays (contiguous passes, faster than
-    broadcasting a column)."""
+    """LayerNorm of a centred, 1/sqrt(L)-scaled z [L, R] (in place) without its shift (folded
+    into the stream's consumers): ``stream (+)= z g / sqrt(var + eps)``. The gain is held as a
+    full [L, R] array (a contiguous pass: faster than broadcasting a column)."""
 
-    def __init__(self, R: int, gain: np.ndarray, shift: np.ndarray | None, residual: bool,
-                 dtype: np.dtype) -> None:
+    def __init__(self, R: int, gain: np.ndarray, residual: bool, dtype: np.dtype) -> None:
         self.s = np.empty(R, dtype=dtype)
-        L = gain.shape[0]
-        self.gain = np.ascontiguousarray(np.broadcast_to(gain[:, None], (L, R)))
-        self.shift = None if shift is None else np.ascontiguousarray(
-            np.broadcast_to(shift[:, None], (L, R)))
+        self.gain = np.ascontiguousarray(np.broadcast_to(gain[:, None], (gain.shape[0], R)))
         self.residual = residual
 
     def __call__(self, z: np.ndarray, stream: np.ndarray | None) -> None:
-        """Normalise z; add it to (residual) or write it into ``stream`` (same elements as
-        z, any shape); with ``stream`` None leave the result in z."""
+        """Normalise z; add it to (``residual``) or write it into ``stream`` [L, R]; with
+        ``stream`` None leave the result in z."""
         s = self.s
         np.einsum("ij,ij->j", z, z, out=s)
         np.add(s, _EPS, out=s)
         np.sqrt(s, out=s)
         np.reciprocal(s, out=s)
         np.multiply(z, self.gain, out=z)
-        if stream is not None and stream.shape != z.shape:  # e.g. [L, B, m] of [L, B, N]
-            np.multiply(z, s, out=z)
-            if self.shift is not None:
-                np.add(z, self.shift, out=z)
-            z = z.reshape(stream.shape)
-            if self.residual:
-                np.add(stream, z, out=stream)
-            else:
-                np.copyto(stream, z)
-        elif stream is not None and not self.residual:
-            if self.shift is None:
-                np.multiply(z, s, out=stream)
-            else:
-                np.multiply(z, s, out=z)
-                np.add(z, self.shift, out=stream)
-        else:
-            np.multiply(z, s, out=z)
-            if self.shift is not None:
-                np.add(z, self.shift, out=z)
-            if stream is not None:
-                np.add(stream, z, out=stream)
+        if stream is not None and not self.residual:
+            np.multiply(z, s, out=stream)
+            return
+        np.multiply(z, s, out=z)
+        if stream is not None:
+            np.add(stream, z, out=stream)
 
 
 class _MLPRun:
@@ -526,27 +516,36 @@ class _MLPRun:
 
 
 class _Workspace:
-    """Buffers and the per-step evaluation of one batch size B (feature-major)."""
+    """Buffers and the per-step evaluation of one batch size B (feature-major; every product
+    is one 2-D BLAS call)."""
 
     def __init__(self, g: NumpyGNS, B: int) -> None:
         dt, act = g.dtype, g.bind_act
-        m, N, F, L, E, El = g.m, g.N, g.F, g.latent, g.E, g.E_last
-        RN, RE, Rm, REl = N * B, E * B, m * B, El * B
+        m, N, L, E, El = g.m, g.N, g.latent, g.E, g.E_last
+        RN, RE, REl = N * B, E * B, El * B
         self.g, self.B = g, B
+        gemm = blas.get_blas_funcs("gemm", dtype=dt)
 
-        def bm(a: np.ndarray) -> np.ndarray:  # batch 1: plain 2-D products
-            return a[0] if B == 1 else a
+        def acc(A: np.ndarray, Bm: np.ndarray, C: np.ndarray) -> Callable[[], None]:
+            """C += A @ Bm in place (C-ordered arrays, as Fortran transposes)."""
+            def run() -> None:
+                gemm(1.0, Bm.T, A.T, 1.0, C.T, overwrite_c=True)
 
-        # ---- inputs and the node encoder's first layer (batch-major, float64)
-        self.FQ = np.empty((B, m * F + 8))
-        self.FEAT = bm(_view(self.FQ[:, : m * F], (B, m, F)))
-        self.QV = self.FQ[:, m * F:]
+            probe = gemm(0.0, Bm.T, A.T, 1.0, C.T, overwrite_c=True)
+            if not np.shares_memory(probe, C):
+                raise RuntimeError("BLAS gemm did not update its output in place")
+            return run
+
+        # ---- inputs and the node encoder's first layer (float64)
+        self.FEAT = np.empty((B, g.M_feat.shape[1]))  # = [B m, F]
+        self.FEAT2 = _view(self.FEAT, (B * m, g.F))
         K = g.K_node
-        self.NZ = np.zeros((B, N, K))  # box rows stay 0
-        self.NZ_m = bm(self.NZ[:, :m])
+        self.NZ = np.empty((B * m, K))
+        self.NZ3 = _view(self.NZ, (B, m, K))
         self.Q = np.empty((B, K))
         self.Q3 = self.Q[:, None, :]
         self.NB = np.empty((B, N, K))
+        self.NB_m = self.NB[:, :m]
         NBT = self.NB.transpose(2, 0, 1)  # [K, B, N]
         H1n = g.H1_node
         self.NBT_pre, self.NBT_pos = NBT[:H1n], NBT[H1n:]
@@ -557,15 +556,13 @@ class _Workspace:
         V = np.zeros((2 + 2 * L, B, N), dtype=dt)
         V[0] = 1.0
         V[1] = g.in_degree[None, :]
-        self.V = V
         V2 = _view(V, (2 + 2 * L, RN))
-        self.V2 = V2
+        self.V2, self.Vin = V2, V2[: 2 + L]
         self.v = V2[2: 2 + L]
         e = np.empty((L, B, E), dtype=dt)
         e2 = _view(e, (L, RE))
-        self.e2 = e2
         self.node_enc = _MLPRun(g.node_enc, RN, dt, act,  # first_act activates
-                                _LayerNorm(RN, g.node_gain, g.node_shift, False, dt), True)
+                                _LayerNorm(RN, g.node_gain, False, dt), True)
         # ---- edge encoder
         self.P32 = np.empty((2, B, N), dtype=dt)
         self.P32_2 = _view(self.P32, (2 * B, N))
@@ -575,74 +572,66 @@ class _Workspace:
         self.Zd = _view(Z[:2], (2 * B, E))
         self.Z3, self.Zn = self.Z2[:3], self.Z2[4]
         self.EP = np.empty((g.W_enc.shape[0], RE), dtype=dt)
+        self.e2 = e2
         self.edge_enc = _MLPRun(g.edge_enc, RE, dt, act,
-                                _LayerNorm(RE, g.edge_gain, None, False, dt))
-        # ---- processor
+                                _LayerNorm(RE, g.edge_gain, False, dt))
+        # ---- processor (the last step: edges into reduced nodes, a contiguous copy of them)
         self.blocks = []
         nb = len(g.blocks)
-        V3T = V.transpose(1, 0, 2)  # [B, 2+2L, N]
-        eT = e.transpose(1, 0, 2)  # [B, L, E]
         for j, blk in enumerate(g.blocks):
             last = j == nb - 1
             Hr = blk["W_r"].shape[0]
-            RS = np.empty((Hr, B, 2 * N), dtype=dt)
-            RST = RS.transpose(1, 0, 2)
-            Re, Eb, Rn = (REl, El, Rm) if last else (RE, E, RN)
-            P = np.empty((Hr, B, Eb), dtype=dt)
-            G = np.empty((Hr * B, Eb), dtype=dt)
+            Eb, Re = (El, REl) if last else (E, RE)
+            RS = np.empty((2 * Hr, RN), dtype=dt)
+            P = np.empty((Hr, Re), dtype=dt)
+            P_G = _view(P, (Hr * B, Eb))
+            RS_r, RS_s = _view(RS[:Hr], (Hr * B, N)), _view(RS[Hr:], (Hr * B, N))
+            D_r, D_s = (g.D_r_last, g.D_s_last) if last else (g.D_r, g.D_s)
             Hn = blk["W_n"].shape[0]
-            NP = np.empty((Hn, B, Rn // B), dtype=dt)
+            NP = np.empty((Hn, RN), dtype=dt)
             run = dict(
-                W_r=blk["W_r"], W_s=blk["W_s"], W_e=blk["W_e"], W_n=blk["W_n"],
-                Vin=bm(V3T[:, : 2 + L]), RS_r=bm(RST[:, :, :N]), RS_s=bm(RST[:, :, N:]),
-                RS2=_view(RS, (Hr * B, 2 * N)), D_rs=g.D_rs[:, :Eb], G=G,
-                P=P, P2=_view(P, (Hr, Re)), P_G=_view(P, (Hr * B, Eb)),
+                W_rs=np.concatenate([blk["W_r"], blk["W_s"]], 0), W_e=blk["W_e"],
+                W_n=blk["W_n"], RS=RS, P=P, gather=(acc(RS_r, D_r, P_G), acc(RS_s, D_s, P_G)),
                 edge=_MLPRun(blk["echain"], Re, dt, act,
-                             _LayerNorm(Re, blk["edge_gain"], None, True, dt)),
-                node=_MLPRun(blk["nchain"], Rn, dt, act,
-                             _LayerNorm(Rn, blk["node_gain"], blk["node_shift"], True, dt)),
-                NP=NP, NP2=_view(NP, (Hn, Rn)), last=last)
+                             _LayerNorm(Re, blk["edge_gain"], True, dt)),
+                node=_MLPRun(blk["nchain"], RN, dt, act,
+                             _LayerNorm(RN, blk["node_gain"], True, dt)),
+                NP=NP, last=last)
+            agg = _view(V[2 + L:], (L * B, N))
             if last:
+                EL = np.empty((L, B, El), dtype=dt)
                 steps = run["edge"].steps
-                y = steps[-1][2] if steps else run["P2"]  # the edge MLP's output [L, R]
-                run.update(
-                    eT_last=bm(eT[:, :, :El]), P_T=bm(P.transpose(1, 0, 2)),
-                    e_last=e[:, :, :El],
-                    y=y, y3=_view(y, (L, B, El)), yG=_view(y, (L * B, El)),
-                    inc=g.inc_T_last, agg=_view(V[2 + L:], (L * B, N))[:, :m],
-                    Vm=bm(V3T[:, :, :m]), NP_T=bm(NP.transpose(1, 0, 2)),
-                    vm=V[2: 2 + L, :, :m])
+                y = steps[-1][2] if steps else P  # the edge MLP's output [L, B El]
+                run.update(e_src=e[:, :, :El], EL=EL, ein=_view(EL, (L, REl)), y=y,
+                           agg_in=_view(y, (L * B, El)), inc=g.inc_T_last, agg=agg[:, :m])
             else:
-                run.update(e2=e2, eG=_view(e, (L * B, E)), inc=g.inc_T,
-                           agg=_view(V[2 + L:], (L * B, N)), v=self.v, V2=V2)
+                run.update(ein=e2, agg_in=_view(e, (L * B, E)), inc=g.inc_T, agg=agg)
             self.blocks.append(run)
-        # ---- decoder (reduced nodes); its last product writes into the trajectory row
-        self.Vm_T = bm(V3T[:, : 2 + L, :m])  # [B, 2+L, m]
+        # ---- decoder, on all nodes (the reduced ones are copied into the trajectory row)
         mats = g.dec_chain.mats
+        H0 = g.dec_first.shape[0]
+        D1 = np.empty((H0, RN), dtype=dt)
+        self.D1 = D1
+        self.dec_mid = []
+        x = D1
+        for W in mats[:-1]:
+            self.dec_mid.append((act(x.shape), W, np.empty((W.shape[0], RN), dtype=dt)))
+            x = self.dec_mid[-1][2]
+        self.dec_act = act(x.shape) if mats else None
         self.dec_last = mats[-1] if mats else None
-        if mats:
-            H0 = g.dec_first.shape[0]
-            D1 = np.empty((H0, B, m), dtype=dt)
-            self.D1_T, self.D1_2 = bm(D1.transpose(1, 0, 2)), _view(D1, (H0, Rm))
-            self.dec_mid = []
-            x = self.D1_2
-            for W in mats[:-1]:
-                self.dec_mid.append((act(x.shape), W, np.empty((W.shape[0], Rm), dtype=dt)))
-                x = self.dec_mid[-1][2]
-            self.dec_act = act(x.shape)
-            self.dec_x = x  # input of the last layer [H+1, B m]
-            self.dec_x3 = bm(_view(x, (x.shape[0], B, m)).transpose(1, 0, 2))
+        A = np.empty((2, B, N), dtype=dt)
+        self.A2 = _view(A, (2, RN))
 
     def step(self, xin: np.ndarray, acc: np.ndarray) -> None:
-        """One network evaluation: xin [B, n+2] = [X, u, 1] -> acc [B, 2, m] ([2, m] at
-        B = 1; a view of the trajectory row): the normalised accelerations."""
+        """One network evaluation: xin [B, n+2] = [X, u, 1] -> acc [2, B, m] (a view of the
+        trajectory row): the normalised accelerations of the reduced particles."""
         g, matmul = self.g, np.matmul
         # ---- node encoder
-        matmul(xin, g.M_in, out=self.FQ)
-        matmul(self.FEAT, g.W_z, out=self.NZ_m)
-        matmul(self.QV, g.W_q, out=self.Q)
+        matmul(xin, g.M_feat, out=self.FEAT)
+        matmul(self.FEAT2, g.W_z, out=self.NZ)
+        matmul(xin, g.W_q, out=self.Q)
         np.add(self.Q3, g.C_n, out=self.NB)
-        np.add(self.NB, self.NZ, out=self.NB)
+        np.add(self.NB_m, self.NZ3, out=self.NB_m)
         self.first_act(self.NBT_pre, self.X1)
         np.copyto(self.P32, self.NBT_pos)
         self.node_enc(self.X1_2, self.v)
@@ -654,36 +643,34 @@ class _Workspace:
         self.edge_enc(self.EP, self.e2)
         # ---- processor
         for b in self.blocks:
-            matmul(b["W_r"], b["Vin"], out=b["RS_r"])
-            matmul(b["W_s"], b["Vin"], out=b["RS_s"])
-            matmul(b["RS2"], b["D_rs"], out=b["G"])
+            matmul(b["W_rs"], self.Vin, out=b["RS"])  # [W_r v + b; W_s v] per node
             if b["last"]:
-                matmul(b["W_e"], b["eT_last"], out=b["P_T"])
-                np.add(b["P_G"], b["G"], out=b["P_G"])
-                b["edge"](b["P2"], None)  # normalised, left in y
-                np.add(b["y3"], b["e_last"], out=b["y3"])  # updated edges into reduced nodes
-                matmul(b["yG"], b["inc"], out=b["agg"])
-                matmul(b["W_n"], b["Vm"], out=b["NP_T"])
-                b["node"](b["NP2"], b["vm"])
+                np.copyto(b["EL"], b["e_src"])
+            matmul(b["W_e"], b["ein"], out=b["P"])
+            for gather in b["gather"]:  # + the receiver and sender terms per edge
+                gather()
+            if b["last"]:
+                b["edge"](b["P"], None)  # normalised, left in y
+                np.add(b["y"], b["ein"], out=b["y"])  # the updated edges into reduced nodes
             else:
-                matmul(b["W_e"], b["e2"], out=b["P2"])
-                np.add(b["P_G"], b["G"], out=b["P_G"])
-                b["edge"](b["P2"], b["e2"])
-                matmul(b["eG"], b["inc"], out=b["agg"])
-                matmul(b["W_n"], b["V2"], out=b["NP2"])
-                b["node"](b["NP2"], b["v"])
+                b["edge"](b["P"], self.e2)
+            matmul(b["agg_in"], b["inc"], out=b["agg"])  # sum over senders
+            matmul(b["W_n"], self.V2, out=b["NP"])
+            b["node"](b["NP"], self.v)
         # ---- decoder
+        matmul(g.dec_first, self.Vin, out=self.D1)
         if self.dec_last is None:  # a single linear layer
-            matmul(g.dec_first, self.Vm_T, out=acc)
-            return
-        matmul(g.dec_first, self.Vm_T, out=self.D1_T)
-        x = self.D1_2
-        for act, W, out in self.dec_mid:
-            act(x, x)
-            matmul(W, x, out=out)
-            x = out
-        self.dec_act(x, x)
-        matmul(self.dec_last, self.dec_x3, out=acc)
+            x = self.D1
+        else:
+            x = self.D1
+            for act, W, out in self.dec_mid:
+                act(x, x)
+                matmul(W, x, out=out)
+                x = out
+            self.dec_act(x, x)
+            matmul(self.dec_last, x, out=self.A2)
+            x = self.A2
+        np.copyto(acc, _view(x, (2, self.B, g.N))[:, :, : g.m])
 
 
 def _copy(x: np.ndarray, out: np.ndarray) -> None:

@@ -228,7 +228,7 @@ def _drop_layer_norm(g: NumpyGNS, ws) -> None:  # noqa: ANN001
 
 
 def _drop_input_normalisation(g: NumpyGNS, ws) -> None:  # noqa: ANN001
-    g.M_in[-1, : g.m * g.F] = 0.0  # the feature offsets (normalisation means)
+    g.M_feat[-1] = 0.0  # the feature offsets (normalisation means)
 
 
 def _drop_sum_over_senders(g: NumpyGNS, ws) -> None:  # noqa: ANN001
