@@ -233,8 +233,8 @@ def main(argv: list[str] | None = None) -> int:
         best = min(new, new_np) if new_np == new_np else new
         verdict = "" if target is None else f"target <= {target}: " + (
             "met" if best <= target else "NOT met")
-        print(f"  {name:38s} {ref:10.4g} {new:10.4g} {new_np:10.4g} {ref / best:7.1f}x  "
-              f"{verdict}")
+        ratio = f"{ref / best:7.1f}x" if ref == ref else f"{'-':>8s}"
+        print(f"  {name:38s} {ref:10.4g} {new:10.4g} {new_np:10.4g} {ratio}  {verdict}")
     if "sim_episode_s" in res:
         print(f"  simulator episode {res['sim_episode_s']:.3g} s, batched "
               f"{res['sim_batched_per_episode_s']:.3g} s per episode; fast rollout speed-up "

@@ -118,7 +118,8 @@ class _Chain:
 
     ``lins``: (w [out, in], b [out]) float64; each input carries the extra row act(1) =
     ``alpha``; every output but the last gets the extra row 1 (for the next activation).
-    ``centre``: fold the LayerNorm centring into the last layer.
+    ``centre``: fold the LayerNorm centring into the last layer and give it an extra output
+    row sqrt(eps) (so that the column sum of squares of its output is var + eps).
     """
 
     def __init__(self, lins: list[tuple[np.ndarray, np.ndarray]], alpha: float,
@@ -128,7 +129,9 @@ class _Chain:
             last = i == len(lins) - 1
             W = np.concatenate([w, (b / alpha)[:, None]], 1)
             if last and centre:
-                W = _centre(w.shape[0]) @ W
+                row = np.zeros((1, W.shape[1]))
+                row[0, -1] = np.sqrt(_EPS) / alpha
+                W = np.concatenate([_centre(w.shape[0]) @ W, row], 0)
             if not last:
                 row = np.zeros((1, W.shape[1]))
                 row[0, -1] = 1.0 / alpha
@@ -467,17 +470,24 @@ class _LayerNorm:
     into the stream's consumers): ``stream (+)= z g / sqrt(var + eps)``. The gain is held as a
     full [L, R] array (a contiguous pass: faster than broadcasting a column)."""
 
-    def __init__(self, R: int, gain: np.ndarray, residual: bool, dtype: np.dtype) -> None:
+    def __init__(self, R: int, gain: np.ndarray, residual: bool, dtype: np.dtype,
+                 eps_row: bool) -> None:
         self.s = np.empty(R, dtype=dtype)
-        self.gain = np.ascontiguousarray(np.broadcast_to(gain[:, None], (gain.shape[0], R)))
+        self.L = gain.shape[0]
+        self.gain = np.ascontiguousarray(np.broadcast_to(gain[:, None], (self.L, R)))
         self.residual = residual
+        self.eps_row = eps_row
 
     def __call__(self, z: np.ndarray, stream: np.ndarray | None) -> None:
-        """Normalise z; add it to (``residual``) or write it into ``stream`` [L, R]; with
-        ``stream`` None leave the result in z."""
+        """Normalise z [L, R] (with ``eps_row``, [L+1, R] whose last row is sqrt(eps)); add
+        it to (``residual``) or write it into ``stream`` [L, R]; with ``stream`` None leave
+        the result in z[:L]."""
         s = self.s
         np.einsum("ij,ij->j", z, z, out=s)
-        np.add(s, _EPS, out=s)
+        if self.eps_row:
+            z = z[: self.L]
+        else:
+            np.add(s, _EPS, out=s)
         np.sqrt(s, out=s)
         np.reciprocal(s, out=s)
         np.multiply(z, self.gain, out=z)
@@ -562,7 +572,8 @@ class _Workspace:
         e = np.empty((L, B, E), dtype=dt)
         e2 = _view(e, (L, RE))
         self.node_enc = _MLPRun(g.node_enc, RN, dt, act,  # first_act activates
-                                _LayerNorm(RN, g.node_gain, False, dt), True)
+                                _LayerNorm(RN, g.node_gain, False, dt,
+                                           bool(g.node_enc.mats)), True)
         # ---- edge encoder
         self.P32 = np.empty((2, B, N), dtype=dt)
         self.P32_2 = _view(self.P32, (2 * B, N))
@@ -574,7 +585,8 @@ class _Workspace:
         self.EP = np.empty((g.W_enc.shape[0], RE), dtype=dt)
         self.e2 = e2
         self.edge_enc = _MLPRun(g.edge_enc, RE, dt, act,
-                                _LayerNorm(RE, g.edge_gain, False, dt))
+                                _LayerNorm(RE, g.edge_gain, False, dt,
+                                           bool(g.edge_enc.mats)))
         # ---- processor (the last step: edges into reduced nodes, a contiguous copy of them)
         self.blocks = []
         nb = len(g.blocks)
@@ -593,15 +605,17 @@ class _Workspace:
                 W_rs=np.concatenate([blk["W_r"], blk["W_s"]], 0), W_e=blk["W_e"],
                 W_n=blk["W_n"], RS=RS, P=P, gather=(acc(RS_r, D_r, P_G), acc(RS_s, D_s, P_G)),
                 edge=_MLPRun(blk["echain"], Re, dt, act,
-                             _LayerNorm(Re, blk["edge_gain"], True, dt)),
+                             _LayerNorm(Re, blk["edge_gain"], True, dt,
+                                        bool(blk["echain"].mats))),
                 node=_MLPRun(blk["nchain"], RN, dt, act,
-                             _LayerNorm(RN, blk["node_gain"], True, dt)),
+                             _LayerNorm(RN, blk["node_gain"], True, dt,
+                                        bool(blk["nchain"].mats))),
                 NP=NP, last=last)
             agg = _view(V[2 + L:], (L * B, N))
             if last:
                 EL = np.empty((L, B, El), dtype=dt)
                 steps = run["edge"].steps
-                y = steps[-1][2] if steps else P  # the edge MLP's output [L, B El]
+                y = steps[-1][2][:L] if steps else P  # the edge MLP's output [L, B El]
                 run.update(e_src=e[:, :, :El], EL=EL, ein=_view(EL, (L, REl)), y=y,
                            agg_in=_view(y, (L * B, El)), inc=g.inc_T_last, agg=agg[:, :m])
             else:

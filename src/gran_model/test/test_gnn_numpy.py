@@ -224,7 +224,7 @@ def _drop_node_residual(g: NumpyGNS, ws) -> None:  # noqa: ANN001
 
 
 def _drop_layer_norm(g: NumpyGNS, ws) -> None:  # noqa: ANN001
-    ws.edge_enc.norm = lambda z, stream: np.copyto(stream, z)
+    ws.edge_enc.norm = lambda z, stream: np.copyto(stream, z[: stream.shape[0]])
 
 
 def _drop_input_normalisation(g: NumpyGNS, ws) -> None:  # noqa: ANN001
