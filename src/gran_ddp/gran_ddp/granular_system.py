@@ -83,9 +83,10 @@ class GranularSystem:
     ``rollout_backend``: what evaluates the forward-only calls (:meth:`step`, :meth:`rollout`,
     :meth:`rollout_policy`) on the fast path: ``"numpy"``, the model's ``numpy_path(dtype)``
     (gran_model.gnn_numpy.NumpyGNS: the same network as a fixed sequence of NumPy calls,
-    float64 states), or ``"torch"``, the fast path itself. None (default): numpy where the
-    model has ``numpy_path`` and the fast path is on (measured faster side by side,
-    bench/bench_model.py and bench/bench_rti_backends.py), else torch. Jacobians are torch.
+    float64 states), or ``"torch"``, the fast path itself. None (default): numpy on the CPU
+    where the model has ``numpy_path`` and the fast path is on (measured faster side by side
+    at the planner's batch sizes, bench/bench_rti_backends.py), else torch. Jacobians are
+    always torch.
     """
 
     control_dim = 1
@@ -133,7 +134,9 @@ class GranularSystem:
                              f"{rollout_backend!r}")
         self.forward = None  # the NumPy forward path (step, rollout, rollout_policy)
         numpy_builder = getattr(model, "numpy_path", None)
-        if rollout_backend != "torch" and self.fast is not None and numpy_builder is not None:
+        if self.fast is not None and numpy_builder is not None and (
+                rollout_backend == "numpy"
+                or (rollout_backend is None and self.device.type == "cpu")):
             self.forward = numpy_builder(np.float64 if self.dtype == torch.float64
                                          else np.float32)
         if rollout_backend == "numpy" and self.forward is None:

@@ -49,6 +49,7 @@ per-mode or shared types).
 from __future__ import annotations
 
 import copy
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -164,7 +165,7 @@ class NumpyGNS:
     Entry points, float64 numpy in and out, batched, with the shapes and semantics of the
     same methods of gran_model.gnn_fast.FastGNS (n = (C+1)(2m+2), the stacked state of
     gran_model.transition): :meth:`step`, :meth:`rollout`, :meth:`rollout_policy`.
-    Not thread-safe (buffers are reused between calls).
+    Thread-safe: each thread gets its own buffers (reused between its calls).
     """
 
     def __init__(self, gns: GNS, box_particles: torch.Tensor | np.ndarray,
@@ -194,7 +195,7 @@ class NumpyGNS:
         self.alpha = float(one[0])  # act(1): the extra row after an activation
         self.bind_act = _binder(c.activation, dtype)
         self._pack(k)
-        self._work: dict[int, _Workspace] = {}
+        self._work: dict[tuple[int, int], _Workspace] = {}  # (thread, B) -> buffers
 
     @classmethod
     def from_model(cls, model: Any, dtype: Any = np.float32) -> NumpyGNS:
@@ -331,9 +332,10 @@ class NumpyGNS:
 
     # -------------------------------------------------------------- evaluation
     def _workspace(self, B: int) -> _Workspace:
-        ws = self._work.get(B)
+        key = (threading.get_ident(), B)
+        ws = self._work.get(key)
         if ws is None:
-            ws = self._work[B] = _Workspace(self, B)
+            ws = self._work[key] = _Workspace(self, B)
         return ws
 
     def _trajectory(self, B: int, T: int) -> np.ndarray:

@@ -243,8 +243,25 @@ def test_the_comparison_catches_a_mutated_network(episodes, mutate):
     g = NumpyGNS.from_model(model, np.float64)
     assert _accel_rel(g.step(X, u), ref, X, model) < 1e-10
     bad = NumpyGNS.from_model(model, np.float64)
-    mutate(bad, bad._workspace(X.shape[0]))
+    mutate(bad, bad._workspace(X.shape[0]))  # this thread's buffers
     assert _accel_rel(bad.step(X, u), ref, X, model) > 1e-3
+
+
+def test_threads_use_their_own_buffers(small_model):
+    """Concurrent rollouts on one instance (BLAS releases the GIL) give the serial results."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    model, _ = small_model
+    g = NumpyGNS.from_model(model, np.float64)
+    rng = np.random.default_rng(0)
+    X0 = model.transition.stacked_state(np.zeros((6, 4, 2)), np.tile([0.5, 0.0], (6, 1)))
+    X0 = X0.numpy()[None]
+    Us = [rng.uniform(-3, 3, (1, 40)) for _ in range(8)]
+    serial = [g.rollout(X0, U) for U in Us]
+    with ThreadPoolExecutor(4) as pool:
+        parallel = list(pool.map(lambda U: g.rollout(X0, U), Us))
+    for a, b in zip(serial, parallel):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_rejects_bad_inputs(small_model):
