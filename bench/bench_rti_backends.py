@@ -10,8 +10,9 @@ shared machine drifts over both alike):
 2. real-time iteration: a plan of ``--target`` (PlannerConfig(horizon, max_iterations)),
    then ``--ticks`` RTI ticks per backend (``RealTimeIteration`` on
    ``GranularSystem(model, rollout_backend=...)``, the MPC cost of the controller), each from
-   its own predicted next state plus the same small noise; the mean tick breakdown
-   (``rti.last_timings``: derivatives, backward, forward, jacobians, total).
+   its own predicted next state plus the same small noise, the two backends alternating tick
+   by tick; the mean and the fastest tick breakdown (``rti.last_timings``: derivatives,
+   backward, forward, jacobians, total).
 
 Usage::
 
@@ -105,7 +106,7 @@ def rti_ticks(model, args) -> dict[str, dict[str, float]]:  # noqa: ANN001
                                  ILQROptions(u_lower=-cfg.u_max, u_upper=cfg.u_max))
             for b in BACKENDS}
     rng = np.random.default_rng(1)
-    parts = {b: {} for b in BACKENDS}
+    ticks_ms: dict[str, dict[str, list[float]]] = {b: {} for b in BACKENDS}
     for phase in ("warm-up", "timed"):
         ticks = 2 if phase == "warm-up" else args.ticks
         state = {b: (res.X[1], res.U[0]) for b in BACKENDS}
@@ -120,7 +121,11 @@ def rti_ticks(model, args) -> dict[str, dict[str, float]]:  # noqa: ANN001
                 state[b] = (r.X[1], r.U[0])
                 if phase == "timed":
                     for key, v in rtis[b].last_timings.items():
-                        parts[b][key] = parts[b].get(key, 0.0) + 1e3 * v / ticks
+                        ticks_ms[b].setdefault(key, []).append(1e3 * v)
+    parts: dict = {b: {k: float(np.mean(v)) for k, v in ticks_ms[b].items()} for b in BACKENDS}
+    for b in BACKENDS:
+        parts[f"{b}_min"] = {k: float(np.min(v)) for k, v in ticks_ms[b].items()}
+        parts[f"{b}_ticks"] = ticks_ms[b]
     parts["plan"] = {"seconds": plan_s, "cost": float(res.cost), "horizon": res.horizon}
     return parts
 
@@ -161,10 +166,14 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{name:34s} {t:9.3f} {n:9.3f} {t / n:6.2f}x")
     pl = out["rti"]["plan"]
     print(f"RTI ticks after a plan of {args.target} ({pl['seconds']:.2f} s, horizon "
-          f"{pl['horizon']}), mean of {args.ticks} [ms]:")
-    for key in out["rti"]["torch"]:
-        t, n = out["rti"]["torch"][key], out["rti"]["numpy"][key]
-        print(f"  {key:32s} {t:9.2f} {n:9.2f} {t / n:6.2f}x")
+          f"{pl['horizon']}), {args.ticks} ticks [ms]:   mean: torch / numpy / ratio;   "
+          f"min: torch / numpy / ratio")
+    rt = out["rti"]
+    for key in rt["torch"]:
+        t, n = rt["torch"][key], rt["numpy"][key]
+        tm, nm = rt["torch_min"][key], rt["numpy_min"][key]
+        print(f"  {key:32s} {t:9.2f} {n:9.2f} {t / n:6.2f}x   {tm:9.2f} {nm:9.2f} "
+              f"{tm / nm:6.2f}x")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1)
