@@ -95,7 +95,9 @@ def test_both_modes_execute_the_same_plan(runs):
     assert all(c.mode == 0 for c in ol.values()), "open loop had safe holds: not comparable"
     for k in fb:
         assert fb[k].feedforward == pytest.approx(ol[k].feedforward, abs=1e-9)
-        assert ol[k].feedback == 0.0 and ol[k].accel_x == pytest.approx(ol[k].feedforward)
+        assert ol[k].feedback == 0.0
+        if not ol[k].guarded:  # else the box guard moved it (toward rest, inside the workspace)
+            assert ol[k].accel_x == pytest.approx(ol[k].feedforward)
     assert max(abs(c.feedback) for c in fb.values()) > 0.0
 
 

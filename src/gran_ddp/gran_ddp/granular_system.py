@@ -83,10 +83,12 @@ class GranularSystem:
     ``rollout_backend``: what evaluates the forward-only calls (:meth:`step`, :meth:`rollout`,
     :meth:`rollout_policy`) on the fast path: ``"numpy"``, the model's ``numpy_path(dtype)``
     (gran_model.gnn_numpy.NumpyGNS: the same network as a fixed sequence of NumPy calls,
-    float64 states), or ``"torch"``, the fast path itself. None (default): numpy on the CPU
-    where the model has ``numpy_path`` and the fast path is on (measured faster side by side
-    at the planner's batch sizes, bench/bench_rti_backends.py), else torch. Jacobians are
-    always torch.
+    float64 states), or ``"torch"``, the fast path itself. None (default): torch. NumPy is
+    faster at the planner's batch sizes (bench/bench_rti_backends.py: RTI forward 1.3x on the
+    latent-64 reference model) but not the default yet: its float64 states change float32
+    plans (example1 cost 42.5 with torch, 58.0 with numpy after 10 iterations; the optimiser
+    is sensitive to rounding), and the suite results in results/ were made with torch.
+    Jacobians are always torch.
     """
 
     control_dim = 1
@@ -134,9 +136,7 @@ class GranularSystem:
                              f"{rollout_backend!r}")
         self.forward = None  # the NumPy forward path (step, rollout, rollout_policy)
         numpy_builder = getattr(model, "numpy_path", None)
-        if self.fast is not None and numpy_builder is not None and (
-                rollout_backend == "numpy"
-                or (rollout_backend is None and self.device.type == "cpu")):
+        if self.fast is not None and numpy_builder is not None and rollout_backend == "numpy":
             self.forward = numpy_builder(np.float64 if self.dtype == torch.float64
                                          else np.float32)
         if rollout_backend == "numpy" and self.forward is None:

@@ -143,14 +143,16 @@ def test_ilqr_through_granular_system_reaches_goal_and_matches_reference():
 
 
 def test_rollout_backends_numpy_and_torch_agree(tmp_path):
-    """The default forward path of a LearnedModel is gran_model's NumPy one; it gives the
+    """The NumPy forward path of a LearnedModel (opt-in; the default is torch) gives the
     torch fast path's steps, rollouts and line-search rollouts (float32 layers)."""
     from gran_model.model_io import load_model
     from tiny_model import make_tiny_model_dir
 
     model = load_model(make_tiny_model_dir(tmp_path / "m"))
-    sys_np, sys_t = GranularSystem(model), GranularSystem(model, rollout_backend="torch")
+    sys_np = GranularSystem(model, rollout_backend="numpy")
+    sys_t = GranularSystem(model, rollout_backend="torch")
     assert sys_np.forward is not None and sys_t.forward is None
+    assert GranularSystem(model).forward is None  # the default keeps the suite's numerics
     L = sys_np.layout
     rng = np.random.default_rng(0)
     z = np.repeat(1e-2 * rng.standard_normal((1, L.num_modes, 2)), L.num_frames, 0)
