@@ -16,10 +16,11 @@ from rosutil import ROOT, node_env
 MODEL = ROOT / "models" / "reference"
 STEPS = 90
 # Example 1 (steep slope): with the reference model feedback on the projected simulator state
-# ends at 5.36e-3 m from the target against 15.14e-3 m open loop (`make reproduce`, results/).
-# On example 2 it does not (11.49 against 8.07: the learned Jacobians steer toward the model's
-# nominal, not the plant's best shape; README results), so the end-to-end comparison of the
-# modes is made on example 1, where a broken gain (sign, layout, clipping) loses the 3x.
+# ends at 6.28e-3 m from the target against 7.47e-3 m open loop (`make reproduce`, results/;
+# the lock-step loop is deterministic, so this test reproduces those two runs). Feedback is no
+# better than open loop on 4 of the 16 suite targets, and the NumPy rollout path (float64
+# states) changes this plan enough to lose the margin, so the test pins the default path; a
+# broken gain (sign, layout, clipping) makes feedback diverge from the nominal and fail it.
 TARGET = "example1"
 pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
                                 reason="reference model missing")
