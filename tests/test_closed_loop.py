@@ -67,10 +67,11 @@ def test_every_step_has_cloud_state_and_command_in_order(runs):
     ax = {m.step: m.ax for m in msgs[topics.BOX_STATE]}
     for c in msgs[topics.BOX_COMMAND]:
         assert ax[c.step + 1] == pytest.approx(c.accel_x, abs=1e-12)
-        if c.guarded:  # the box guard moved it toward rest / inside the workspace
-            assert c.clipped and abs(c.accel_x) <= 8.0
-        else:
-            assert c.accel_x == pytest.approx(np.clip(c.feedforward + c.feedback, -8, 8))
+        # the clipped sum, unless the box guard moved it (then `clipped` is set as well)
+        guarded = c.clipped and c.accel_x != pytest.approx(
+            np.clip(c.feedforward + c.feedback, -8, 8))
+        assert guarded or c.accel_x == pytest.approx(np.clip(c.feedforward + c.feedback, -8, 8))
+        assert abs(c.accel_x) <= 8.0
         assert len(c.nominal_state) == 108
     preds = [m.step for m in msgs[topics.SUBSPACE_PREDICTION]]
     assert preds == list(range(6, last + 1))
@@ -97,7 +98,7 @@ def test_both_modes_execute_the_same_plan(runs):
     for k in fb:
         assert fb[k].feedforward == pytest.approx(ol[k].feedforward, abs=1e-9)
         assert ol[k].feedback == 0.0
-        if not ol[k].guarded:  # else the box guard moved it (toward rest, inside the workspace)
+        if not ol[k].clipped:  # else clipped or moved by the box guard
             assert ol[k].accel_x == pytest.approx(ol[k].feedforward)
     assert max(abs(c.feedback) for c in fb.values()) > 0.0
 

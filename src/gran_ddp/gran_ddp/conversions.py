@@ -38,7 +38,6 @@ def command_msg(cmd: Any, mode: str, frame_dt: float, nominal_state: np.ndarray 
     return BoxCommand(
         header=header(step_to_ns(cmd.step, frame_dt), topics.FRAME_WORLD), step=int(cmd.step),
         accel_x=float(cmd.u[0]), feedforward=float(cmd.feedforward[0]),
-        feedback=float(cmd.feedback[0]), clipped=bool(cmd.clipped),
-        guarded=bool(getattr(cmd, "guarded", False)), mode=code,
+        feedback=float(cmd.feedback[0]), clipped=bool(cmd.clipped), mode=code,
         nominal_state=np.asarray([] if nominal_state is None else nominal_state,
                                  dtype=np.float64))

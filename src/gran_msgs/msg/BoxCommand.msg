@@ -3,9 +3,9 @@
 # Gain sign convention (see Plan.msg): accel_x = feedforward + feedback with
 #   feedforward = u_bar_k                        (nominal control of the plan)
 #   feedback    = K_k (X_k - X_bar_k)           (X_k measured stacked state, X_bar_k nominal)
-# then clipped to the planner's bounds; `clipped` says whether clipping changed it, and
-# `guarded` whether the box guard (gran_ddp.box_guard) then moved it to keep the final box
-# speed and the workspace bounds reachable (exact box kinematics).
+# then clipped to the planner's bounds; `clipped` says whether clipping changed it. The box
+# guard (gran_ddp.box_guard) may then move accel_x to keep the final box speed and the
+# workspace reachable: then clipped is true and accel_x differs from the clipped sum.
 #
 # header.stamp    : simulation time of frame `step` (the state the command was computed from).
 # header.frame_id : "world".
@@ -17,7 +17,6 @@ float64 accel_x        # [m/s^2] commanded world-frame x acceleration of the box
 float64 feedforward    # [m/s^2] feed-forward part u_bar_k
 float64 feedback       # [m/s^2] feedback part K_k (X_k - X_bar_k), before clipping
 bool clipped           # true if accel_x differs from feedforward + feedback because of bounds
-bool guarded           # true if the box guard moved accel_x (then clipped is true as well)
 
 uint8 MODE_OPEN_LOOP=0 # plan replayed without feedback (the paper's validation)
 uint8 MODE_FEEDBACK=1  # u = u_bar + K (X - X_bar)
