@@ -9,7 +9,9 @@ MODEL="${MODEL:-$ROOT/models/reference}"
 TARGET="${TARGET:-example1}"
 MODE="${MODE:-feedback}"
 [[ -f "$MODEL/metadata.json" ]] || { echo "demo: no model at $MODEL (run make reference-model)" >&2; exit 1; }
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 1 + ($$ + $(date +%s)) % 101 ))}"
+# a domain id leased for this run (scripts/lease_domain.sh): no other run on the host shares it
+. "$ROOT/scripts/lease_domain.sh"
+lease_ros_domain "${ROS_DOMAIN_ID:-}"
 OUT="$ROOT/runs/demo-$(date +%Y%m%d-%H%M%S)"
 t0=$(date +%s)
 ros2 run gran_eval closed_loop --model "$MODEL" --target "$TARGET" --mode "$MODE" --out "$OUT"

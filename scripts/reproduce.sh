@@ -24,7 +24,9 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 set +u; . ./env.sh; set -u
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 1 + ($$ + $(date +%s)) % 101 ))}"
+# a domain id leased for this run (scripts/lease_domain.sh): no other run on the host shares it
+. "$ROOT/scripts/lease_domain.sh"
+lease_ros_domain "${ROS_DOMAIN_ID:-}"
 OUT="$(realpath -m "${OUT:-$ROOT/runs/reproduce}")"
 RESULTS="$(realpath -m "${RESULTS:-$ROOT/results}")"
 ENGINE="${ENGINE:-local}"

@@ -8,22 +8,8 @@ set +u; . ./env.sh; set -u
 # A domain id of this run only (1..101), so that concurrent runs on one host do not mix: a
 # lease on /tmp/gran_ros_domains/<id>.lock, the lock files of gran_common.ros_domain, held by
 # this shell until it exits (a suite or another test run on the host then takes other ids).
-if [[ -n "${GRAN_TEST_DOMAIN_ID:-}" ]]; then
-  export ROS_DOMAIN_ID="$GRAN_TEST_DOMAIN_ID"
-else
-  mkdir -p /tmp/gran_ros_domains
-  leased=""
-  for id in $(shuf -i 1-101); do
-    exec {lease_fd}<>"/tmp/gran_ros_domains/$id.lock"
-    if flock -n "$lease_fd"; then
-      export ROS_DOMAIN_ID="$id" leased=1
-      break
-    fi
-    exec {lease_fd}>&-
-  done
-  [[ -n "$leased" ]] || {
-    echo "make test: every ROS domain id 1..101 is leased on this host" >&2; exit 1; }
-fi
+. "$ROOT/scripts/lease_domain.sh"
+lease_ros_domain "${GRAN_TEST_DOMAIN_ID:-}" || exit 1
 # DDS stays on loopback: env.sh (and conftest.py, through gran_common.dds) set the project's
 # Fast DDS profile; the tests check that no socket is bound outside 127.0.0.0/8.
 t0=$(date +%s)
