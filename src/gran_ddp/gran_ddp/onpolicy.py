@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from gran_ddp.targets import PRESETS, Target, TargetError, load_target
+from gran_ddp.targets import PRESETS, Target, TargetError, expand_target_items, load_target
 from gran_model.data import file_sha256
 
 __all__ = [
@@ -129,7 +129,6 @@ class OnPolicyConfig:
 def _expand(items: Sequence[str | Path]) -> list[Path]:
     """Directories -> their *.npz (a suite root -> its tuning/ folder); files stay; presets
     are refused (they are evaluation targets)."""
-    from gran_ddp.targets import expand_target_items
     for item in items:
         if str(item) in PRESETS:
             raise OnPolicyError(f"target {str(item)!r} is an evaluation preset: the on-policy "

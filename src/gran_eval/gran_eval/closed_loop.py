@@ -160,6 +160,14 @@ def recorder_ready(log_text: str, expected: dict[str, int] | None = None) -> boo
     return all(counts.get(t, 0) >= n for t, n in want.items())
 
 
+SETTLE_FRAMES = 6  # the simulator's uncontrolled frames 0..C (C + 1, sim_node settle_frames)
+
+
+def last_frame(steps: int) -> int:
+    """Index of an episode's last frame: settle frames 0..C, then `steps` controlled ones."""
+    return SETTLE_FRAMES - 1 + steps
+
+
 # the planner's default iteration cap (a test checks it equals PlannerConfig.max_iterations;
 # not imported here, which would load torch for `--help`)
 PLAN_ITERATIONS = 20
@@ -236,9 +244,9 @@ def main(argv: list[str] | None = None) -> int:
         "with SIGKILL?); its children were stopped with it (see logs/)"), indent=1))
     rc = 1
     try:
-        frames = 6 + args.steps  # settle frames 0..5, then N controlled ones
+        expect = expected_messages(last_frame(args.steps) + 1, args.steps)
         ros2run("record", "gran_eval", "record", "--out", str(out / "bag"),
-                *(f"--expect={t}={k}" for t, k in expected_messages(frames, args.steps).items()))
+                *(f"--expect={t}={k}" for t, k in expect.items()))
         ros2run("sim", "gran_sim", "sim_node", "--ros-args", "-p", f"n_particles:={n}",
                 "-p", f"box_width:={width}", "-p", f"seed:={seed}",
                 "-p", f"material:={args.material}", "-p", f"controlled_steps:={args.steps}",
@@ -313,7 +321,7 @@ def _drive(args, procs, summary, t_start) -> int:
     node = rclpy.create_node("closed_loop_driver")
     states: dict[int, BoxState] = {}
     commands: dict[int, BoxCommand] = {}
-    last = 5 + args.steps  # settle_frames - 1 + N
+    last = last_frame(args.steps)
 
     def keep(table, m) -> None:  # a stray message with an absurd step cannot end the run
         if 0 <= m.step <= last:

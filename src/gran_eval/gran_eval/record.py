@@ -120,7 +120,6 @@ class RecorderNode:
         self.rec = BagRecorder(args.out, storage=args.storage, time_source=args.time_source,
                                max_messages=args.max_messages, compression=args.compression)
         self.subs: dict[str, Any] = {}
-        self.counts: dict[str, int] = {}
         self._warned: set[str] = set()
         for topic, msgtype in args.typed.items():
             self._subscribe(topic, msgtype)
@@ -156,9 +155,9 @@ class RecorderNode:
     def _on_message(self, topic: str, raw: bytes) -> None:
         from gran_eval.rosio import offered_qos
         now = self.node.get_clock().now().nanoseconds
-        self.rec.write(topic, raw, now, offered=lambda: offered_qos(self.node, topic))
-        n = self.counts[topic] = self.counts.get(topic, 0) + 1
-        if n == self.args.expected.get(topic):
+        written = self.rec.write(topic, raw, now, offered=lambda: offered_qos(self.node, topic))
+        n = self.rec.topics[topic].count  # BagRecorder's count of what is in the bag
+        if written and n == self.args.expected.get(topic):
             print(f"record: received {n} messages on {topic}", flush=True)
 
     def _discover(self) -> None:

@@ -156,8 +156,8 @@ def main(args: list[str] | None = None) -> int:
             self.done = False
             self.frame = None
             self.last_free_run = 0.0
-            self.matched_at: float | None = None
-            self.waiting_since = time.monotonic()
+            self.matched_at: float | None = None  # (both also set by reset_episode)
+            self.waiting_since = 0.0
             period = 0.005
             if self.p["mode"] == "free_run" and self.p["free_run_rate"] > 0:
                 period = min(period, 1.0 / self.p["free_run_rate"])
