@@ -43,6 +43,40 @@ def _median_time(fn: Callable[[], object], repeat: int) -> float:
     return statistics.median(times)
 
 
+def gemm_rate(threads: int, repeat: int = 20) -> dict[str, float]:
+    """Measured float32 GEMM rates [GFLOP/s] of this process (its thread policy): a large
+    square product (the machine's practical peak) and a product of the GNN's own shape
+    (a 64 x 64 layer on the 240 edges of 16 batch-1 graphs, small-matrix efficiency)."""
+    out = {}
+    for name, (m, k, n) in {"gemm_gflops_peak": (1024, 1024, 1024),
+                            "gemm_gflops_layer": (64, 64, 240 * 16)}.items():
+        a = torch.rand(m, k)
+        b = torch.rand(k, n)
+        a @ b
+        t = _median_time(lambda a=a, b=b: [a @ b for _ in range(repeat)], 3) / repeat
+        out[name] = 2.0 * m * k * n / t / 1e9
+    return out
+
+
+def arithmetic_floor(fast, Xs: torch.Tensor, U: torch.Tensor, x1: torch.Tensor,
+                     u1: torch.Tensor, peak_gflops: float) -> dict[str, float]:
+    """FLOPs of the fast path's step (batch 1) and of its Jacobians over the horizon, counted
+    by torch.utils.flop_counter on the eager kernel (the scripted one runs the same
+    products), and the time they take at ``peak_gflops``: no implementation of these
+    products on this CPU can be faster (a lower bound, the targets stand beside it)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        fast.kernel.step(x1, u1)
+    step = fc.get_total_flops()
+    with FlopCounterMode(display=False) as fc:
+        fast.jacobians(Xs, U)
+    jac = fc.get_total_flops()
+    return {"step_mflop": step / 1e6, "jacobians_gflop": jac / 1e9,
+            "step_ms_floor": 1e3 * step / (peak_gflops * 1e9),
+            "jacobians_s_floor": jac / (peak_gflops * 1e9)}
+
+
 def build_default_model(latent: int, mp_steps: int, box_particles: int):  # noqa: ANN201
     from gran_model.data import make_windows, reduce_episode
     from gran_model.features import compute_stats
@@ -153,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     res["rollout_batched_per_episode_s_numpy"] = _median_time(
         lambda: nump.rollout(XBn, UBn), a.repeat) / B
     res["jacobians_s_fast"] = _median_time(lambda: fast.jacobians(Xs, U), a.repeat)
+    res.update(gemm_rate(a.threads))
+    res.update(arithmetic_floor(eager, Xs, U, x1, u1, res["gemm_gflops_peak"]))
     res["jacobians_s_fast_vmap"] = _median_time(lambda: fast.jacobians(Xs, U, "vmap"),
                                                 a.repeat)
     res["rollout_s_fast"] = _median_time(lambda: fast.rollout(X0[None], U[:, 0][None]),
@@ -235,6 +271,10 @@ def main(argv: list[str] | None = None) -> int:
             "met" if best <= target else "NOT met")
         ratio = f"{ref / best:7.1f}x" if ref == ref else f"{'-':>8s}"
         print(f"  {name:38s} {ref:10.4g} {new:10.4g} {new_np:10.4g} {ratio}  {verdict}")
+    print(f"  arithmetic floor at the measured GEMM peak {res['gemm_gflops_peak']:.0f} GFLOP/s "
+          f"(GNN-layer shape {res['gemm_gflops_layer']:.0f}): step {res['step_mflop']:.2f} MFLOP "
+          f"-> {res['step_ms_floor']:.3f} ms; Jacobians {res['jacobians_gflop']:.2f} GFLOP -> "
+          f"{res['jacobians_s_floor']:.3f} s")
     if "sim_episode_s" in res:
         print(f"  simulator episode {res['sim_episode_s']:.3g} s, batched "
               f"{res['sim_batched_per_episode_s']:.3g} s per episode; fast rollout speed-up "

@@ -57,6 +57,18 @@ def table(model: dict, ddp: dict) -> str:
         _row("Jacobians over 90 steps [s]", model.get("jacobians_float32_s"),
              model.get("jacobians_s_fast"), "<= 0.05 s",
              model.get("jacobians_s_fast", 1e9) <= 0.05),
+    ]
+    if "jacobians_s_floor" in model:
+        verdict = ("reachable" if model["jacobians_s_floor"] <= 0.05
+                   else "**Jacobian target below the floor**")
+        lines.append(
+            f"| arithmetic floor of the new path at the measured float32 GEMM peak "
+            f"({model['gemm_gflops_peak']:.0f} GFLOP/s, {model.get('threads', 1)} thread): "
+            f"step {model['step_mflop']:.1f} MFLOP, Jacobians {model['jacobians_gflop']:.1f} "
+            f"GFLOP | - | {1e3 * model['step_ms_floor']:.3g} us; "
+            f"{1e3 * model['jacobians_s_floor']:.3g} ms | - | targets 200 us; 50 ms | "
+            f"{verdict} |")
+    lines += [
         _row("90-frame rollout, batch 1 [s]", model.get("rollout_stacked_s"),
              model.get("rollout_s_fast"), "-", None),
         _row(f"rollout per episode, batch {model.get('rollout_big_batch', '?')} (new) / "

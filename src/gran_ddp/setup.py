@@ -25,6 +25,7 @@ setup(
             "make_targets = gran_ddp.targets_cli:main",
             "ddp_node = gran_ddp.ddp_node:main",
             "onpolicy = gran_ddp.onpolicy_cli:main",
+            "tune = gran_ddp.tune_cli:main",
         ],
     },
 )

@@ -1,0 +1,169 @@
+"""Planner weight sweeps on the TUNING targets (issue 12: defaults are tuned there only).
+
+``ros2 run gran_ddp tune --model M --targets runs/reproduce/targets/tuning --modes mpc
+--grid control=0.1,0.03,0.01 --out results/tuning`` runs every (setting, target, mode) as
+one in-process closed loop (gran_ddp.inprocess_loop: the simulator, the projection and the
+planner core of the node graph, without ROS) in a pool of worker processes, and writes
+OUT/tuning.json (every run, and per setting and mode the median / worst A-D, the largest
+final box speed and the share of targets where the mode is no worse than open loop) and
+OUT/tuning.md. Evaluation targets are refused (``split`` "eval" in their meta): a sweep that
+looked at them would tune on the test set.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gran_ddp.costs import CostWeights
+from gran_ddp.targets import TargetError, expand_target_items, load_target
+
+__all__ = ["parse_grid", "run_sweep", "summarise", "markdown"]
+
+MODES = ("open_loop", "feedback", "mpc")
+WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float))
+
+
+def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
+    """``["control=0.1,0.01", "control_change=0,1"]`` -> the product of the values, as a
+    list of overrides of :class:`gran_ddp.costs.CostWeights` (raises ValueError naming a
+    bad name or value)."""
+    axes: dict[str, list[float]] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or name not in WEIGHT_NAMES:
+            raise ValueError(f"grid item {item!r} must be NAME=V1,V2,... with NAME one of "
+                             f"{list(WEIGHT_NAMES)}")
+        try:
+            vals = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"grid item {item!r}: values must be numbers") from None
+        if not vals or not all(np.isfinite(v) and v >= 0 for v in vals):
+            raise ValueError(f"grid item {item!r}: values must be finite and >= 0")
+        axes[name] = vals
+    names = list(axes)
+    return [dict(zip(names, combo, strict=True)) for combo in
+            itertools.product(*(axes[n] for n in names))] or [{}]
+
+
+_MODEL: Any = None
+
+
+def _worker_init(model_dir: str, threads: int) -> None:
+    global _MODEL
+    from gran_common.threads import apply_thread_policy
+    from gran_model.model_io import load_model
+
+    apply_thread_policy(threads)
+    _MODEL = load_model(model_dir)
+
+
+def _run_one(task: tuple[dict[str, float], str, str, int]) -> dict[str, Any]:
+    from gran_ddp.inprocess_loop import run_closed_loop
+    from gran_ddp.planner import PlannerConfig, with_overrides
+
+    setting, target_file, mode, threads = task
+    cfg = with_overrides(PlannerConfig(), **setting)
+    try:
+        res = run_closed_loop(_MODEL, target_file, cfg, mode, threads=threads)
+    except Exception as err:  # noqa: BLE001 - a failed run is a result of the sweep
+        return {"setting": setting, "target": Path(target_file).stem, "mode": mode,
+                "error": f"{type(err).__name__}: {err}"}
+    return {"setting": setting, **res.summary()}
+
+
+def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (setting, mode): runs ok, median / worst A-D [mm], max final box speed [m/s],
+    and the share of targets with A-D no worse than open loop of the same setting."""
+    key = lambda r: json.dumps(r["setting"], sort_keys=True)  # noqa: E731
+    ol = {(key(r), r["target"]): r["A_D_mm"] for r in runs
+          if r["mode"] == "open_loop" and "error" not in r}
+    out = []
+    for (k, mode), group in itertools.groupby(
+            sorted(runs, key=lambda r: (key(r), r["mode"])), key=lambda r: (key(r), r["mode"])):
+        group = list(group)
+        ok = [r for r in group if "error" not in r]
+        ad = np.array([r["A_D_mm"] for r in ok])
+        vs = [r["A_D_mm"] <= ol[(k, r["target"])] + 1e-9 for r in ok if (k, r["target"]) in ol]
+        out.append({"setting": json.loads(k), "mode": mode, "runs_ok": len(ok),
+                    "runs": len(group),
+                    "median_A_D_mm": float(np.median(ad)) if len(ad) else None,
+                    "worst_A_D_mm": float(ad.max()) if len(ad) else None,
+                    "max_final_speed": max((r["final_box_speed"] for r in ok), default=None),
+                    "no_worse_than_open_loop": f"{sum(vs)}/{len(vs)}" if vs else None})
+    return out
+
+
+def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]]) -> str:
+    """The sweep as Markdown: per setting and mode, then every run."""
+    lines = ["# Planner weight sweep on the tuning targets", "",
+             "Written by `ros2 run gran_ddp tune` (gran_ddp.tuning). A-D: RMSE target vs the "
+             "simulator's final frame, full space, in-process closed loop "
+             "(gran_ddp.inprocess_loop).", "",
+             "| setting | mode | runs ok | median A-D [mm] | worst A-D [mm] | "
+             "max final speed [m/s] | no worse than open loop |", "|---|---|---|---|---|---|---|"]
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    fmt4 = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+    for s in summary:
+        lines.append(f"| {s['setting']} | {s['mode']} | {s['runs_ok']}/{s['runs']} | "
+                     f"{fmt(s['median_A_D_mm'])} | {fmt(s['worst_A_D_mm'])} | "
+                     f"{fmt4(s['max_final_speed'])} | "
+                     f"{s['no_worse_than_open_loop'] or '-'} |")
+    lines += ["", "| setting | target | mode | A-D [mm] | final speed [m/s] | box x [m] | "
+              "max abs(u) | s |", "|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        if "error" in r:
+            lines.append(f"| {r['setting']} | {r['target']} | {r['mode']} | error: "
+                         f"{r['error']} | | | | |")
+            continue
+        lines.append(f"| {r['setting']} | {r['target']} | {r['mode']} | {r['A_D_mm']:.2f} | "
+                     f"{r['final_box_speed']:.4f} | {r['box_x_min']:.3f}..{r['box_x_max']:.3f}"
+                     f" | {r['peak_u']:.2f} | {r['seconds']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[dict[str, float]],
+              modes: Sequence[str], out: str | Path, workers: int = 2,
+              threads: int = 1) -> dict[str, Any]:
+    """Run the sweep (see module docstring); returns the written tuning.json content."""
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise ValueError(f"modes {list(modes)} must be values of {list(MODES)}")
+    if workers < 1 or threads < 1:
+        raise ValueError(f"workers = {workers} and threads = {threads} must be >= 1")
+    files = [Path(p) for p in expand_target_items(list(targets), presets=False,
+                                                      suite_split="tuning")]
+    if not files:
+        raise TargetError(f"no target files in {list(targets)}")
+    for f in files:
+        split = load_target(f).meta.get("split")
+        if split != "tuning":
+            raise TargetError(f"target {f} has split {split!r}; tune only on 'tuning' "
+                              "targets (gran_ddp.target_suite)")
+    tasks = [(s, str(f), m, threads) for s in grid for f in files for m in modes]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs: list[dict[str, Any]] = []
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init,
+                             initargs=(str(model_dir), threads)) as pool:
+        for r in pool.map(_run_one, tasks):
+            runs.append(r)
+            print(json.dumps(r), flush=True)
+    summary = summarise(runs)
+    data = {"model": str(model_dir), "targets": [str(f) for f in files],
+            "grid": grid, "modes": list(modes), "summary": summary, "runs": runs}
+    tmp = out / "tuning.json.tmp"
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, out / "tuning.json")
+    (out / "tuning.md").write_text(markdown(summary, runs))
+    return data

@@ -1,0 +1,156 @@
+"""In-process closed loop (gran_ddp.inprocess_loop) and the tuning sweep (gran_ddp.tuning).
+
+Tiny set-up as test_onpolicy: 120 particles, 30 controlled steps, a tiny model trained two
+epochs on two design episodes, one tuning and one evaluation target made by the simulator.
+Known answers: in open loop the commands are the plan's (bounded, guarded) and re-simulating
+them with a fresh simulator gives the loop's final frame and A-D exactly (no frame/command
+offset); MPC re-plans every step and ends inside the task's hard constraints.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gran_ddp.target_suite import MotionSpec
+
+torch.set_num_threads(1)
+
+STEPS = 30
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from gran_ddp.target_suite import write_suite
+    from gran_model.data import load_dataset
+    from gran_model.training import TrainConfig, train
+    from gran_sim.config import SimConfig
+    from gran_sim.dataset import generate
+    from gran_sim.design import get_design
+
+    root = tmp_path_factory.mktemp("tuning")
+    cfg = SimConfig().with_overrides(scene={"n_particles": 120}).replace(
+        controlled_steps=STEPS)
+    generate(root / "data", get_design("small")[:2], cfg, "small", batch_size=2,
+             command="test")
+    specs = [MotionSpec("tune_tiny", "push", 1, {"a1": 3.0, "n1": 5, "n2": 3}, 0.35, 311,
+                        "tuning", "tiny push to +x"),
+             MotionSpec("eval_tiny", "push", -1, {"a1": 3.0, "n1": 5, "n2": 3}, 0.40, 312,
+                        "eval", "tiny push to -x")]
+    write_suite(root / "suite", cfg, specs, batch_size=2, min_rest=10)
+    episodes, info = load_dataset(root / "data")
+    train(episodes, TrainConfig(num_modes=4, num_box_particles=6, latent=16, mlp_hidden=16,
+                                mp_steps=1, epochs=2, batch_size=32, threads=1),
+          root / "model", dataset_info=info, progress=False)
+    return root
+
+
+def test_open_loop_commands_are_the_plan_and_resimulate_exactly(setup):
+    from gran_ddp.inprocess_loop import run_closed_loop
+    from gran_ddp.planner import PlannerConfig, plan
+    from gran_ddp.targets import load_target
+    from gran_model.model_io import load_model
+    from gran_sim.config import SimConfig
+    from gran_sim.solver import Simulator
+
+    model = load_model(setup / "model")
+    tfile = setup / "suite" / "tuning" / "tune_tiny.npz"
+    cfg = PlannerConfig(max_iterations=3)
+    res = run_closed_loop(model, tfile, cfg, "open_loop")
+    C = model.history
+    assert res.safe_commands == 0 and res.accel.shape == (C + STEPS,)
+    assert np.all(res.accel[:C] == 0.0)
+    target = load_target(tfile)
+    planned, _, _ = plan(model, target, PlannerConfig(max_iterations=3, horizon=STEPS))
+    U = np.asarray(planned.U)[:, 0]
+    moved = np.abs(res.accel[C:] - U) > 1e-9  # only where the box guard acted
+    assert moved.sum() <= 3, f"open-loop commands differ from the plan at {moved.sum()} steps"
+    sim = Simulator(SimConfig.from_dict(target.meta["config"]), arch="cpu", batch=1,
+                    widths=[target.box_width])
+    frame = sim.reset(int(target.meta["seed"]))
+    for u in res.accel:
+        frame = sim.step(float(u))
+    np.testing.assert_array_equal(frame.positions, res.final_positions)
+    want = 1e3 * np.sqrt(np.mean(np.sum((target.positions - frame.positions) ** 2, -1)))
+    assert res.A_D_mm == pytest.approx(want, rel=1e-12)
+    assert res.peak_u <= 8.0
+
+
+def test_mpc_replans_every_step_and_meets_the_hard_constraints(setup, monkeypatch):
+    from gran_ddp import controller
+    from gran_ddp.inprocess_loop import run_closed_loop
+    from gran_ddp.planner import PlannerConfig
+    from gran_model.model_io import load_model
+
+    ticks = []
+    real = controller.ClosedLoopController._replan
+
+    def counting(self, step, X):
+        ticks.append(step)
+        return real(self, step, X)
+
+    monkeypatch.setattr(controller.ClosedLoopController, "_replan", counting)
+    model = load_model(setup / "model")
+    res = run_closed_loop(model, setup / "suite" / "tuning" / "tune_tiny.npz",
+                          PlannerConfig(max_iterations=3), "mpc")
+    C = model.history
+    assert ticks == list(range(C + 1, C + STEPS)), ticks
+    assert res.safe_commands == 0
+    assert res.final_box_speed <= 0.02 + 1e-9, res.final_box_speed
+    assert 0.2 - 1e-9 <= res.box_x_min and res.box_x_max <= 0.8 + 1e-9
+
+
+def test_grid_parsing_and_bad_values():
+    from gran_ddp.tuning import parse_grid
+
+    assert parse_grid([]) == [{}]
+    assert parse_grid(["control=0.1,0.01", "control_change=0,1"]) == [
+        {"control": 0.1, "control_change": 0.0}, {"control": 0.1, "control_change": 1.0},
+        {"control": 0.01, "control_change": 0.0}, {"control": 0.01, "control_change": 1.0}]
+    with pytest.raises(ValueError, match="'gain=1'.*NAME one of"):
+        parse_grid(["gain=1"])
+    with pytest.raises(ValueError, match="values must be numbers"):
+        parse_grid(["control=a"])
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        parse_grid(["control=-1"])
+
+
+def test_summary_counts_targets_no_worse_than_open_loop():
+    from gran_ddp.tuning import summarise
+
+    def run(t, mode, ad, s=0.1):
+        return {"setting": {"control": s}, "target": t, "mode": mode, "A_D_mm": ad,
+                "final_box_speed": 0.01}
+
+    runs = [run("a", "open_loop", 5.0), run("a", "mpc", 4.0), run("b", "open_loop", 2.0),
+            run("b", "mpc", 3.0), run("c", "open_loop", 1.0), run("c", "mpc", 1.0),
+            run("a", "open_loop", 1.0, 0.01), run("a", "mpc", 9.0, 0.01),
+            {"setting": {"control": 0.01}, "target": "b", "mode": "mpc", "error": "x"}]
+    by = {(json.dumps(s["setting"]), s["mode"]): s for s in summarise(runs)}
+    mpc = by[(json.dumps({"control": 0.1}), "mpc")]
+    assert mpc["no_worse_than_open_loop"] == "2/3" and mpc["median_A_D_mm"] == 3.0
+    assert mpc["worst_A_D_mm"] == 4.0 and mpc["runs_ok"] == 3
+    other = by[(json.dumps({"control": 0.01}), "mpc")]
+    assert other["runs_ok"] == 1 and other["runs"] == 2
+    assert other["no_worse_than_open_loop"] == "0/1"
+
+
+def test_sweep_writes_its_files_and_refuses_evaluation_targets(setup, tmp_path):
+    from gran_ddp.targets import TargetError
+    from gran_ddp.tune_cli import main
+    from gran_ddp.tuning import run_sweep
+
+    with pytest.raises(TargetError, match="split 'eval'"):
+        run_sweep(setup / "model", [setup / "suite" / "eval"], [{}], ["open_loop"], tmp_path)
+    assert main(["--model", str(setup / "model"), "--targets", str(setup / "suite"),
+                 "--grid", "bogus=1", "--out", str(tmp_path)]) == 2
+    data = run_sweep(setup / "model", [setup / "suite"], [{"control": 0.1}, {"control": 0.01}],
+                     ["open_loop"], tmp_path / "sweep", workers=1)
+    assert [r["target"] for r in data["runs"]] == ["tune_tiny", "tune_tiny"]
+    assert all("error" not in r for r in data["runs"])
+    on_disk = json.loads((tmp_path / "sweep" / "tuning.json").read_text())
+    assert on_disk["summary"] == data["summary"] and len(on_disk["summary"]) == 2
+    assert "| {'control': 0.01} | open_loop | 1/1 |" in (
+        tmp_path / "sweep" / "tuning.md").read_text()
