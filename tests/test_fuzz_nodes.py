@@ -412,6 +412,8 @@ def test_bad_parameters_and_files_give_one_line_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     cases = [("gran_ddp", "ddp_node", [f"model_dir:={model}", "horizon:=0"], "horizon"),
              ("gran_ddp", "ddp_node", [f"model_dir:={model}", "u_max:=abc"], "u_max"),
+             ("gran_ddp", "ddp_node", [f"model_dir:={model}", "mpc_control_weight:=-0.5"],
+              "mpc_control_weight"),
              ("gran_model", "model_node", [f"model_dir:={model}", "max_command:=-1.0"],
               "max_command"),
              ("gran_model", "model_node", [f"model_dir:={tmp_path / 'none'}"], "none"),

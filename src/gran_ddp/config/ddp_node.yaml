@@ -9,6 +9,8 @@ ddp_node:
     mpc_iterations: 5      # iLQR cap of one MPC re-plan
     replan_interval: 1     # MPC: a real-time iteration every this many steps
     u_max: 8.0             # [m/s^2] control bound
+    control_weight: 0.1    # [s^4/m^2] R of open_loop and feedback plans
+    mpc_control_weight: 0.03  # [s^4/m^2] R of mpc plans and re-plans (tuning targets)
     state_timeout: 3.0     # [s] then the safe command is sent
     brake_time: 0.25       # [s] safe command a = -v / brake_time
     publish_replans_every: 1  # MPC: every re-plan on /gran/plan (0: only the first plan)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from dataclasses import replace
 
 from gran_common.node_params import (
     ParamSpec,
@@ -49,6 +50,9 @@ SPECS = [
     ParamSpec("replan_interval", 1, "MPC: one real-time iteration (gran_ddp.rti) every this "
               "many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
+    ParamSpec("control_weight", 0.1, "[s^4/m^2] R of open_loop and feedback plans", 0.0, 1e6),
+    ParamSpec("mpc_control_weight", 0.03, "[s^4/m^2] R of the mpc mode's plan and re-plans "
+              "(chosen on the tuning targets, results/tuning)", 0.0, 1e6),
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
@@ -83,7 +87,7 @@ def main(args: list[str] | None = None) -> int:
 
     from .controller import ClosedLoopController
     from .conversions import command_msg, plan_msg
-    from .planner import PlannerConfig, plan
+    from .planner import PlannerConfig, config_for_mode, plan, with_overrides
     from .targets import TargetError, load_target
 
     class PlanStopped(RuntimeError):
@@ -103,10 +107,11 @@ def main(args: list[str] | None = None) -> int:
                 raise ValueError("parameter model_dir is required")
             self.models = {}
             self.model = self.get_model(self.p["model_dir"])
-            self.cfg = PlannerConfig(horizon=self.p["horizon"],
-                                     max_iterations=self.p["max_iterations"],
-                                     mpc_iterations=self.p["mpc_iterations"],
-                                     u_max=self.p["u_max"])
+            self.cfg = with_overrides(
+                PlannerConfig(horizon=self.p["horizon"], max_iterations=self.p["max_iterations"],
+                              mpc_iterations=self.p["mpc_iterations"], u_max=self.p["u_max"],
+                              mpc_control_weight=self.p["mpc_control_weight"]),
+                control=self.p["control_weight"])
             self.ctrl = self.make_controller(self.model, self.p["mode"])
             self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,
                                                  qos(topics.BOX_COMMAND))
@@ -175,6 +180,7 @@ def main(args: list[str] | None = None) -> int:
         def make_plan(self, target_spec, model, mode, cfg, feedback=None) -> tuple[bool, str]:
             target = load_target(target_spec)
             target.check(model.pca.num_particles)
+            cfg = config_for_mode(cfg, mode)
             t0 = time.perf_counter()
             result, system, _ = plan(model, target, cfg, callback=feedback)
             with self.lock:
@@ -200,9 +206,8 @@ def main(args: list[str] | None = None) -> int:
         def execute(self, handle):
             goal = handle.request
             mode = {0: "open_loop", 1: "feedback", 2: "mpc"}[goal.mode]
-            cfg = PlannerConfig(horizon=goal.horizon or self.cfg.horizon,
-                                max_iterations=goal.max_iterations or self.cfg.max_iterations,
-                                mpc_iterations=self.cfg.mpc_iterations, u_max=self.cfg.u_max)
+            cfg = replace(self.cfg, horizon=goal.horizon or self.cfg.horizon,
+                          max_iterations=goal.max_iterations or self.cfg.max_iterations)
 
             def feedback(it, cost, mu, alpha):
                 if self.shutting_down() or handle.is_cancel_requested:

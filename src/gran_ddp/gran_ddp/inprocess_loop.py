@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from gran_ddp.planner import PlannerConfig, plan
+from gran_ddp.planner import PlannerConfig, config_for_mode, plan
 from gran_ddp.targets import Target, TargetError, load_target
 
 __all__ = ["LoopResult", "run_closed_loop"]
@@ -92,6 +92,7 @@ def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
             np.max(np.abs(init - target.initial_positions)) > 1e-6:
         raise TargetError(f"target {target.name!r}: the simulator does not reproduce its "
                           "initial frames (config or seed differ from the target's)")
+    cfg = config_for_mode(cfg, mode)  # as ddp_node: the mode's control weight
     if target.reference_accels is not None and len(target.reference_accels) != cfg.horizon:
         cfg = replace(cfg, horizon=int(len(target.reference_accels)))  # ends at its frame
     result, _, _ = plan(model, target, cfg)

@@ -43,6 +43,11 @@ class PlannerConfig:
     # steps inside the region where the learned model is accurate (R = 1e-4 gave accepted
     # step sizes of 1/64 .. 1/32 and a 10x slower cost decrease on the reference model).
     weights: CostWeights = field(default_factory=lambda: CostWeights(control=0.1))
+    # R of the MPC mode, its first plan and every re-plan (None: weights.control). MPC
+    # re-plans from the measured state at every step, so model error does not accumulate
+    # along its plan and it can leave the trust region that R = 0.1 keeps for open loop and
+    # feedback. Chosen on the tuning targets only (`ros2 run gran_ddp tune`, results/tuning).
+    mpc_control_weight: float | None = 0.03
     # Hard constraints (gran_ddp.al_ilqr). max_iterations / mpc_iterations then cap the inner
     # line searches over all outer iterations.
     terminal_speed: float | None = 0.02   # [m/s] |v_N| bound; None: no terminal constraint
@@ -68,6 +73,10 @@ class PlannerConfig:
                                               > 2 * self.constraint_tol):
             raise ValueError(f"workspace [{w.workspace_min_x}, {w.workspace_max_x}] m must be "
                              f"wider than 2 constraint_tol = {2 * self.constraint_tol} m")
+        if self.mpc_control_weight is not None and not (
+                np.isfinite(self.mpc_control_weight) and self.mpc_control_weight >= 0):
+            raise ValueError(f"mpc_control_weight = {self.mpc_control_weight} must be finite "
+                             "and >= 0 s^4/m^2, or None")
         if self.al_inner_iterations < 1:
             raise ValueError(f"al_inner_iterations = {self.al_inner_iterations} must be >= 1")
 
@@ -193,6 +202,14 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
         return cost, w_change
 
     return factory
+
+
+def config_for_mode(cfg: PlannerConfig, mode: str) -> PlannerConfig:
+    """The configuration the plans of execution ``mode`` use: in "mpc" the control weight
+    is ``cfg.mpc_control_weight`` (unless None); open_loop and feedback use ``cfg``."""
+    if str(mode) == "mpc" and cfg.mpc_control_weight is not None:
+        return with_overrides(cfg, control=cfg.mpc_control_weight)
+    return cfg
 
 
 def with_overrides(cfg: PlannerConfig, **weights: float) -> PlannerConfig:

@@ -16,7 +16,7 @@ import json
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,16 +25,19 @@ import numpy as np
 from gran_ddp.costs import CostWeights
 from gran_ddp.targets import TargetError, expand_target_items, load_target
 
-__all__ = ["parse_grid", "run_sweep", "summarise", "markdown"]
+__all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
 
 MODES = ("open_loop", "feedback", "mpc")
-WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float))
+# CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
+WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
+    "mpc_control_weight",)
 
 
 def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
     """``["control=0.1,0.01", "control_change=0,1"]`` -> the product of the values, as a
-    list of overrides of :class:`gran_ddp.costs.CostWeights` (raises ValueError naming a
-    bad name or value)."""
+    list of overrides of :class:`gran_ddp.costs.CostWeights` (and of PlannerConfig's
+    ``mpc_control_weight``; a swept ``control`` applies to every mode), raising ValueError
+    naming a bad name or value."""
     axes: dict[str, list[float]] = {}
     for item in items:
         name, sep, values = item.partition("=")
@@ -53,6 +56,20 @@ def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
             itertools.product(*(axes[n] for n in names))] or [{}]
 
 
+def setting_config(setting: dict[str, float]) -> Any:
+    """The PlannerConfig of a sweep setting: the defaults with the setting's weights; a swept
+    ``control`` applies to every mode (the MPC mode's own default R is then not used)."""
+    from gran_ddp.planner import PlannerConfig, with_overrides
+
+    cfg = PlannerConfig()
+    if "control" in setting:
+        cfg = replace(cfg, mpc_control_weight=None)
+    if "mpc_control_weight" in setting:
+        cfg = replace(cfg, mpc_control_weight=setting["mpc_control_weight"])
+    return with_overrides(cfg, **{k: v for k, v in setting.items()
+                                  if k != "mpc_control_weight"})
+
+
 _MODEL: Any = None
 
 
@@ -67,10 +84,9 @@ def _worker_init(model_dir: str, threads: int) -> None:
 
 def _run_one(task: tuple[dict[str, float], str, str, int]) -> dict[str, Any]:
     from gran_ddp.inprocess_loop import run_closed_loop
-    from gran_ddp.planner import PlannerConfig, with_overrides
 
     setting, target_file, mode, threads = task
-    cfg = with_overrides(PlannerConfig(), **setting)
+    cfg = setting_config(setting)
     try:
         res = run_closed_loop(_MODEL, target_file, cfg, mode, threads=threads)
     except Exception as err:  # noqa: BLE001 - a failed run is a result of the sweep

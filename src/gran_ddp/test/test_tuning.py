@@ -154,3 +154,22 @@ def test_sweep_writes_its_files_and_refuses_evaluation_targets(setup, tmp_path):
     assert on_disk["summary"] == data["summary"] and len(on_disk["summary"]) == 2
     assert "| {'control': 0.01} | open_loop | 1/1 |" in (
         tmp_path / "sweep" / "tuning.md").read_text()
+
+
+def test_mode_configs_and_sweep_settings():
+    from gran_ddp.planner import PlannerConfig, config_for_mode
+    from gran_ddp.tuning import setting_config
+
+    cfg = PlannerConfig()
+    assert config_for_mode(cfg, "mpc").weights.control == cfg.mpc_control_weight
+    assert config_for_mode(cfg, "feedback") is cfg and config_for_mode(cfg, "open_loop") is cfg
+    assert config_for_mode(PlannerConfig(mpc_control_weight=None), "mpc").weights.control == \
+        cfg.weights.control
+    with pytest.raises(ValueError, match="mpc_control_weight = -1"):
+        PlannerConfig(mpc_control_weight=-1.0)
+    swept = setting_config({"control": 0.01})
+    assert config_for_mode(swept, "mpc").weights.control == 0.01
+    assert config_for_mode(swept, "feedback").weights.control == 0.01
+    own = setting_config({"mpc_control_weight": 0.02})
+    assert config_for_mode(own, "mpc").weights.control == 0.02
+    assert config_for_mode(own, "open_loop").weights.control == cfg.weights.control
