@@ -10,7 +10,8 @@ Runs (CPU, serial, one JSON line per case on stdout as it finishes, then a markd
    a = 1, slow).
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/validate_sim.py [--quick]
-       [--json out.json]   (--quick: only the layer and the L0 = 0.10 m collapses)
+       [--json out.json] [--flip-ratio 0.98]   (--quick: only the layer and the L0 = 0.10 m
+       collapses; --flip-ratio: solver.flip_ratio of every case)
 """
 
 import argparse
@@ -29,10 +30,14 @@ def main() -> None:
     ap.add_argument("--fine", action="store_true", help="also L0/dx = 80 at a = 1")
     ap.add_argument("--json", default="", help="write all results to this JSON file")
     ap.add_argument("--materials", default="ngf,dp")
+    ap.add_argument("--flip-ratio", type=float, default=0.0,
+                    help="solver.flip_ratio of every case (0: APIC, the default)")
     args = ap.parse_args()
     ensure_taichi("cpu")
     mats = args.materials.split(",")
-    out: dict = {"sim_version": simulator_version(), "layer": [], "collapse": [],
+    ov = {"solver": {"flip_ratio": args.flip_ratio}}
+    out: dict = {"sim_version": simulator_version(), "flip_ratio": args.flip_ratio,
+                 "layer": [], "collapse": [],
                  "convergence": []}
 
     def emit(kind: str, row: dict) -> None:
@@ -41,7 +46,7 @@ def main() -> None:
 
     for m in mats:
         t = time.time()
-        res = settled_layer(m, 0.45, 0.10, seconds=1.5)
+        res = settled_layer(m, 0.45, 0.10, seconds=1.5, overrides=ov)
         emit("layer", {"material": m, "rest_time_s": res.rest_time(),
                        "max_speed_after_1s_mm_s": 1e3 * float(
                            res.max_speed[res.times > 1.0].max()),
@@ -55,7 +60,7 @@ def main() -> None:
         for L0 in sizes:
             for a in (0.5, 1.0, 2.0, 4.0):
                 t = time.time()
-                res = column_collapse(m, a, L0, 20)
+                res = column_collapse(m, a, L0, 20, overrides=ov)
                 lo, hi = collapse_band(a)
                 emit("collapse", {"material": m, "a": a, "L0": L0, "cells": 20, "r": res.r,
                                   "lube": lo, "mu_i": hi, "h_ratio": res.h_ratio,
@@ -68,7 +73,7 @@ def main() -> None:
                 rs = []
                 for c in cells:
                     t = time.time()
-                    rs.append(column_collapse(m, a, 0.10, c).r)
+                    rs.append(column_collapse(m, a, 0.10, c, overrides=ov).r)
                     emit("convergence", {"material": m, "a": a, "L0": 0.10, "cells": c,
                                          "r": rs[-1], "wall_s": time.time() - t})
     if args.json:

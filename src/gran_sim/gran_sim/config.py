@@ -292,6 +292,17 @@ class SolverConfig:
     (see `substep_plan`); `dt` or `substeps` force it instead and are checked against the
     limits. `velocity_margin` is the largest particle speed relative to the box the elastic
     CFL allows for: dt <= cfl dx / (c_p + velocity_margin).
+
+    `flip_ratio` blends the particle velocity update of G2P: v_p = flip_ratio (v_p + grid
+    velocity change) + (1 - flip_ratio) APIC velocity (the affine matrix C stays APIC's).
+    0 (default, the dataset's) is pure APIC. Each APIC transfer removes the sub-cell part of
+    the velocity field, which a frictional floor creates in the basal layer every substep:
+    with the elastic CFL's 367 substeps per frame that dissipation shortens a column-collapse
+    runout at a fixed cell (r(a = 1, DP) 1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps) and
+    makes it converge slowly (+18-22 % from L0/dx = 20 to 40). 0.98: +3.0 % (DP) / +3.8 %
+    (NGF) at a = 1, substep-independent within 1 % (bench/floor_friction.py, the slow
+    convergence tests). Not yet the default: the dataset and the reference model were made
+    with APIC.
     """
 
     frame_dt: float = 1.0 / 60.0   # time between recorded frames [s]
@@ -302,6 +313,7 @@ class SolverConfig:
     max_substeps: int = 4000       # refuse configurations needing more substeps per frame
     grid_margin: int = 3           # grid cells outside the walls and below the floor
     arch: str = "cpu"              # taichi backend: "cpu" (default) or "cuda"/"gpu"/...
+    flip_ratio: float = 0.0        # FLIP share of the G2P velocity update (0: pure APIC)
 
     def __post_init__(self) -> None:
         _check_range("solver.frame_dt", self.frame_dt, 0.0, 1.0, lo_open=True)
@@ -315,6 +327,7 @@ class SolverConfig:
             raise ConfigError("solver.dt and solver.substeps are both set: set at most one")
         _check_int("solver.max_substeps", self.max_substeps, 1, 1_000_000)
         _check_int("solver.grid_margin", self.grid_margin, 3, 64)
+        _check_range("solver.flip_ratio", self.flip_ratio, 0.0, 1.0, hi_open=True)
         if self.arch not in ARCHS:
             raise ConfigError(f"solver.arch = {self.arch!r} is not allowed: choose one of "
                               f"{ARCHS}")

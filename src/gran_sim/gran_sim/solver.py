@@ -5,6 +5,9 @@ P2G (quadratic B-splines, APIC/MLS affine momentum, Kirchhoff stress force) -> g
 (body force g - a_box in the box frame, floor and side walls as static separating Coulomb
 boundaries) -> [NGF: 5-point Laplacian of the fluidity on the grid] -> G2P (velocity, affine
 matrix, advection, clamping to the box, constitutive update in principal Hencky strain).
+The G2P velocity is APIC's by default; cfg.solver.flip_ratio = f > 0 blends in FLIP,
+v_p = f (v_p + interpolated grid velocity change of the substep) + (1 - f) v_APIC, which
+keeps the sub-cell velocity structure APIC drops once per substep (see SolverConfig).
 
 The simulation runs in the box frame (origin: bottom centre of the inner floor, axes of the
 world): the box only translates, so the frame is non-inertial without Coriolis or
@@ -187,6 +190,18 @@ def _collide(v, n, mu: ti.template()):
     return out
 
 
+@ti.func
+def _unpack_velocity(packed, inv_m):
+    """Grid velocity [m/s] from a packed fixed-point momentum (x + y 2^32) and
+    inv_m = MASS_SCALE / (MOM_SCALE * fixed-point mass)."""
+    lo = packed & ti.i64(4294967295)
+    if lo >= ti.i64(2147483648):
+        lo -= ti.i64(4294967296)
+    hi = (packed - lo) // ti.i64(4294967296)
+    return ti.Vector([ti.cast(ti.cast(lo, ti.f64) * inv_m, ti.f32),
+                      ti.cast(ti.cast(hi, ti.f64) * inv_m, ti.f32)])
+
+
 @ti.data_oriented
 class Simulator:
     """Batched 2D MLS-MPM simulator of sand in a translating open-top box.
@@ -243,6 +258,7 @@ class Simulator:
         self.rho0 = cfg.rho0
         self.vol0 = sc.particle_volume
         self.mu_w = float(sc.wall_friction)
+        self.flip = float(cfg.solver.flip_ratio)
         self.gravity = float(sc.gravity)
         self.stress_coef = self.dt * 4.0 * self.inv_dx ** 2 / self.rho0
         self.is_ngf = cfg.material == "ngf"
@@ -302,6 +318,11 @@ class Simulator:
         self.gm = ti.field(i64, shape=(B, nx, ny))   # packed fixed-point mass (all | dense)
         self.gp = ti.field(i64, shape=(B, nx, ny))   # packed fixed-point momentum / m_p
         self.gv = ti.Vector.field(2, f32, shape=(B, nx, ny))  # grid velocity [m/s]
+        if self.flip > 0.0:
+            # flip_ratio > 0: packed momentum / m_p without the stress term, and the grid
+            # velocity change of the substep (body force, stress, boundaries) [m/s]
+            self.gp0 = ti.field(i64, shape=(B, nx, ny))
+            self.gdv = ti.Vector.field(2, f32, shape=(B, nx, ny))
         if self.is_ngf:
             self.ggm = ti.field(i64, shape=(B, nx, ny))      # fluidity * dense mass
             self.gg = ti.field(f32, shape=(B, nx, ny))       # grid fluidity (-1: empty)
@@ -334,6 +355,10 @@ class Simulator:
                 wi = ti.cast(ti.round(weight * MASS_SCALE), ti.i64)
                 mq = ti.cast(ti.round(mom * MOM_SCALE), ti.i64)
                 self.gp[b, I0, I1] += mq[0] + mq[1] * ti.i64(4294967296)
+                if ti.static(self.flip > 0.0):
+                    mq0 = ti.cast(ti.round(weight * (vp + self.C[b, p] @ dpos) * MOM_SCALE),
+                                  ti.i64)
+                    self.gp0[b, I0, I1] += mq0[0] + mq0[1] * ti.i64(4294967296)
                 if ti.static(self.is_ngf):
                     if is_dense:
                         self.gm[b, I0, I1] += wi + wi * ti.i64(1 << MASS_BITS)
@@ -350,15 +375,12 @@ class Simulator:
             packed_m = self.gm[b, i, j]
             mi = packed_m & ti.i64((1 << MASS_BITS) - 1)
             v = ti.Vector([0.0, 0.0])
+            v0 = ti.Vector([0.0, 0.0])   # flip_ratio > 0: transferred velocity, no stress
             if mi > 0:
-                packed = self.gp[b, i, j]
-                lo = packed & ti.i64(4294967295)
-                if lo >= ti.i64(2147483648):
-                    lo -= ti.i64(4294967296)
-                hi = (packed - lo) // ti.i64(4294967296)
                 inv_m = MASS_SCALE / (MOM_SCALE * ti.cast(mi, ti.f64))
-                v = ti.Vector([ti.cast(ti.cast(lo, ti.f64) * inv_m, ti.f32),
-                               ti.cast(ti.cast(hi, ti.f64) * inv_m, ti.f32)])
+                v = _unpack_velocity(self.gp[b, i, j], inv_m)
+                if ti.static(self.flip > 0.0):
+                    v0 = _unpack_velocity(self.gp0[b, i, j], inv_m)
                 v += self.dt * self.body[b]
                 X = (i - self.ox) * self.dx
                 Y = (j - self.oy) * self.dx
@@ -371,6 +393,12 @@ class Simulator:
             self.gv[b, i, j] = v
             self.gm[b, i, j] = 0
             self.gp[b, i, j] = 0
+            if ti.static(self.flip > 0.0):
+                dv = ti.Vector([0.0, 0.0])
+                if mi > 0:
+                    dv = v - v0
+                self.gdv[b, i, j] = dv
+                self.gp0[b, i, j] = 0
             if ti.static(self.is_ngf):
                 md = packed_m >> ti.i64(MASS_BITS)
                 gval = -1.0
@@ -407,6 +435,7 @@ class Simulator:
             fx = X - ti.cast(base, ti.f32)
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
             new_v = ti.Vector([0.0, 0.0])
+            dv_flip = ti.Vector([0.0, 0.0])
             new_C = ti.Matrix([[0.0, 0.0], [0.0, 0.0]])
             lap_g = 0.0
             for i, j in ti.static(ti.ndrange(3, 3)):
@@ -415,10 +444,16 @@ class Simulator:
                 I0, I1 = base[0] + self.ox + i, base[1] + self.oy + j
                 gv = self.gv[b, I0, I1]
                 new_v += weight * gv
+                if ti.static(self.flip > 0.0):
+                    dv_flip += weight * self.gdv[b, I0, I1]
                 new_C += (4.0 * self.inv_dx * weight) * gv.outer_product(dpos)
                 if ti.static(self.is_ngf):
                     lap_g += weight * self.glap[b, I0, I1]
-            self.v[b, p] = new_v
+            if ti.static(self.flip > 0.0):
+                self.v[b, p] = (self.flip * (self.v[b, p] + dv_flip)
+                                + (1.0 - self.flip) * new_v)
+            else:
+                self.v[b, p] = new_v
             self.C[b, p] = new_C
             # ---- advection and clamping to the box
             xn = self.x[b, p] + self.dt * new_v

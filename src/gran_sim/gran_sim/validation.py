@@ -10,6 +10,8 @@ physics table and bench/validate_sim.py).
   per-frame max speed, surface height and the volume bookkeeping (J against a grid density
   estimate, NGF J / J_e).
 - `volume_ratio_estimate`: the volume the particles occupy, from a B-spline density.
+- `sliding_friction`: a thin block dragged over the floor by a box acceleration above the
+  friction limit; returns the effective floor friction coefficient (known answer mu_w).
 """
 
 from __future__ import annotations
@@ -74,12 +76,14 @@ def deposit_slope(pos: np.ndarray, x_lo: float, x_hi: float, dx: float) -> float
 def column_collapse(material: str, a: float, L0: float, cells: int = 20,
                     overrides: dict[str, dict[str, Any]] | None = None,
                     rest_speed: float = 5e-3, t_max: float = 3.0,
-                    seed: int = 1) -> CollapseResult:
+                    seed: int = 1, fit_slope: bool = True) -> CollapseResult:
     """Collapse of a column (width L0 [m], height a L0) released stress-free at the left
     wall of a box wide enough for the mu(I) runout; dx = L0 / cells, 4 particles per cell.
 
     Runs until the max particle speed falls below rest_speed [m/s] (after >= 0.5 s) or
     t_max [s]. overrides: sections of SimConfig fields (e.g. {"ngf": {"d": 1e-3}}).
+    fit_slope=False skips the deposit-slope fit (slope_deg = NaN), for deposits too flat to
+    fit (a frictionless floor).
     """
     dx = L0 / cells
     n = int(round(4.0 * a * L0 * L0 / dx ** 2))
@@ -105,8 +109,38 @@ def column_collapse(material: str, a: float, L0: float, cells: int = 20,
     r = (runout(pos, -width / 2) - L0) / L0
     _, h = surface_heights(pos, np.arange(-width / 2, width / 2 + 1e-12, 2.0 * dx))
     return CollapseResult(a=a, L0=L0, dx=dx, r=r, h_ratio=float(np.nanmax(h)) / (a * L0),
-                          slope_deg=deposit_slope(pos, -width / 2, width / 2, dx),
+                          slope_deg=(deposit_slope(pos, -width / 2, width / 2, dx)
+                                     if fit_slope else float("nan")),
                           rest_time=k / fps, positions=pos, substeps=sim.substeps)
+
+
+def sliding_friction(material: str, dx: float, thickness: float, accel_g: float = 0.6,
+                     wall_friction: float = 0.3, width: float = 0.10, settle: int = 10,
+                     frames: int = 12, seed: int = 0) -> float:
+    """Effective Coulomb coefficient of the floor felt by a sliding block [-].
+
+    A block `width` x `thickness` [m] (4 particles per cell of size dx [m]) rests for
+    `settle` frames in a 0.4 m box, then the box accelerates at accel_g * g (above the
+    friction limit wall_friction * g) for `frames` frames. A rigid Coulomb slider has the
+    relative velocity v = -(a - mu_w g) t, so mu_eff = (a + v / t) / g with v the mean
+    particle x velocity relative to the box at t = frames * frame_dt.
+    """
+    n = int(round(4.0 * width * thickness / dx ** 2))
+    cfg = SimConfig.from_dict({"material": material, "scene": {
+        "box_width": 0.4, "block_width": width, "block_height": thickness,
+        "wall_height": thickness + 0.04, "n_particles": n, "wall_friction": wall_friction}})
+    from .solver import Simulator
+    sim = Simulator(cfg)
+    sim.reset(seed)
+    for _ in range(settle):
+        sim.step(0.0)
+    g = cfg.scene.gravity
+    a = accel_g * g
+    for _ in range(frames):
+        frame = sim.step(a)
+    t = frames * cfg.solver.frame_dt
+    v = float(frame.velocities[:, 0].mean())
+    return (a + v / t) / g
 
 
 def volume_ratio_estimate(pos: np.ndarray, dx: float, vol0: float) -> np.ndarray:

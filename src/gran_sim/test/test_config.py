@@ -100,6 +100,20 @@ def test_bad_values_raise(kwargs, match):
         SimConfig.from_dict(kwargs)
 
 
+def test_flip_ratio_option():
+    """solver.flip_ratio: default 0 (pure APIC, the dataset's transfer), values in [0, 1)
+    accepted, anything else names itself and the allowed range."""
+    assert SimConfig().solver.flip_ratio == 0.0
+    cfg = SimConfig.from_dict(dict(solver=dict(flip_ratio=0.9)))
+    assert SimConfig.from_dict(cfg.to_dict()).solver.flip_ratio == 0.9
+    for bad, rule in ((1.0, "< 1.0"), (-0.1, ">= 0.0")):
+        with pytest.raises(ConfigError, match=rf"solver.flip_ratio = {bad} is not allowed: "
+                                              rf"must be {rule}"):
+            SimConfig.from_dict(dict(solver=dict(flip_ratio=bad)))
+    with pytest.raises(ConfigError, match="solver.flip_ratio must be a number"):
+        SimConfig.from_dict(dict(solver=dict(flip_ratio="apic")))
+
+
 def test_dp_cone_match():
     plane = DPMaterial()
     klar = DPMaterial(cone="klar3d")

@@ -42,7 +42,13 @@ import pytest
 from gran_sim.analysis import surface_angle
 from gran_sim.config import SimConfig
 from gran_sim.solver import Simulator, block_positions
-from gran_sim.validation import collapse_band, column_collapse, mu_i_runout, settled_layer
+from gran_sim.validation import (
+    collapse_band,
+    column_collapse,
+    mu_i_runout,
+    settled_layer,
+    sliding_friction,
+)
 
 
 def _theta(cfg: SimConfig) -> float:
@@ -75,7 +81,8 @@ def test_column_collapse_band(material, a):
 # Cases outside the bands on this simulator (measured by bench/validate_sim.py, 15 Dec):
 # strict xfail, so a fix turns them into failures until the entry is removed. The short
 # columns are 10-20 cells tall and the runout has not converged there (see the
-# convergence test: +18-22 % from L0/dx = 20 to 40 at a = 1).
+# convergence test: +18-22 % from L0/dx = 20 to 40 at a = 1): the APIC transfer's
+# dissipation at the frictional floor, see test_flip_runout_independent_of_substep.
 KNOWN_OUT = {
     ("ngf", 0.5, 0.06): "r = 0.33 below Lube's 0.60",
     ("ngf", 0.5, 0.10): "r = 0.35 below Lube's 0.60",
@@ -114,6 +121,61 @@ def test_column_collapse_convergence(material, a):
     assert abs(r2 / r1 - 1.0) <= 0.05, (
         f"{material} a={a}: r(L0/20) = {r1:.3f}, r(L0/40) = {r2:.3f}, "
         f"change {r2 / r1 - 1:+.1%}")
+
+
+FLIP = {"solver": {"flip_ratio": 0.98}}  # the APIC/FLIP blend of the convergence tests
+
+
+@pytest.mark.parametrize("material", ["ngf", "dp"])
+def test_flip_runout_independent_of_substep(material):
+    """Why the APIC runout at a = 1 has not converged (KNOWN_UNCONVERGED): every APIC
+    transfer removes the sub-cell velocity structure a frictional floor makes in the basal
+    layer, once per substep, so at a fixed cell the runout falls with the substep count
+    (DP, a = 1, L0/dx = 20: r = 1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps; unchanged
+    on a frictionless floor, 3.0556 / 3.0554; bench/floor_friction.py). With
+    solver.flip_ratio = 0.98 twice the substeps change r by <= 2 % (measured 2.0207 ->
+    2.0347 DP, 1.4315 -> 1.4265 NGF); APIC: -7.8 % (DP)."""
+    auto = column_collapse(material, 1.0, 0.10, 20, overrides=FLIP)
+    twice = column_collapse(material, 1.0, 0.10, 20, overrides={
+        "solver": {**FLIP["solver"], "substeps": 2 * auto.substeps}})
+    assert abs(twice.r / auto.r - 1.0) <= 0.02, (
+        f"{material} a=1 flip_ratio=0.98: r = {auto.r:.4f} at {auto.substeps} substeps, "
+        f"{twice.r:.4f} at {twice.substeps} ({twice.r / auto.r - 1:+.1%})")
+
+
+FLIP_UNCONVERGED = {("ngf", 2.0): "r 3.1615 -> 2.9746 (-5.9 %) from L0/dx = 20 to 40"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material,a", [
+    pytest.param(m, a, marks=pytest.mark.xfail(strict=True, reason=FLIP_UNCONVERGED[m, a]))
+    if (m, a) in FLIP_UNCONVERGED else (m, a) for m in ("ngf", "dp") for a in (1.0, 2.0)])
+def test_column_collapse_convergence_flip(material, a):
+    """With solver.flip_ratio = 0.98 the runout changes by <= 5 % from L0/dx = 20 to 40
+    (measured a = 1: NGF 1.4315 -> 1.4865 (+3.8 %), DP 2.0207 -> 2.0807 (+3.0 %);
+    a = 2: DP 4.3409 -> 4.2711 (-1.6 %); NGF 3.1615 -> 2.9746 (-5.9 %): strict xfail)."""
+    r1 = column_collapse(material, a, 0.10, 20, overrides=FLIP).r
+    r2 = column_collapse(material, a, 0.10, 40, overrides=FLIP).r
+    assert abs(r2 / r1 - 1.0) <= 0.05, (
+        f"{material} a={a} flip_ratio=0.98: r(L0/20) = {r1:.3f}, r(L0/40) = {r2:.3f}, "
+        f"change {r2 / r1 - 1:+.1%}")
+
+
+@pytest.mark.parametrize("material", ["ngf", "dp"])
+def test_floor_friction_resolution_consistent(material):
+    """Known answer: a 5 mm block dragged over the floor (box at 0.6 g, mu_w = 0.3) feels
+    mu_eff = mu_w at dx = 5 mm and 2.5 mm (measured 0.2994 / 0.2992 NGF, 0.2993 / 0.2991
+    DP, bench/floor_friction.py). The grid-node Coulomb floor is consistent for a sliding
+    layer, also one thinner than a cell, so the unconverged a = 1 runout (KNOWN_UNCONVERGED)
+    is not a wrong sliding friction."""
+    mu_w = 0.3
+    coarse = sliding_friction(material, 5e-3, 5e-3, wall_friction=mu_w)
+    fine = sliding_friction(material, 2.5e-3, 5e-3, wall_friction=mu_w)
+    for dx, mu in ((5e-3, coarse), (2.5e-3, fine)):
+        assert abs(mu / mu_w - 1.0) < 0.02, (
+            f"{material} dx = {dx * 1e3} mm: effective floor friction {mu:.4f}, mu_w = {mu_w}")
+    assert abs(fine / coarse - 1.0) < 0.01, (
+        f"{material}: effective floor friction {coarse:.4f} (dx 5 mm) -> {fine:.4f} (2.5 mm)")
 
 
 @pytest.mark.parametrize("material", ["ngf", "dp"])

@@ -55,3 +55,23 @@ def test_model_sim_version_check(tmp_path):
     assert model_io._dataset_sim_version({"directory": str(tmp_path)}) == cur
     assert model_io._dataset_sim_version({"sim_version": "x"}) == "x"
     assert model_io._dataset_sim_version(None) is None
+
+
+def test_version_covers_the_flip_transfer(tmp_path):
+    """The optional FLIP blend (solver.flip_ratio, config.py; its kernel code, solver.py)
+    is in the hashed modules: changing its code changes the version although the default
+    (flip_ratio = 0) does not run it."""
+    from pathlib import Path
+
+    import gran_sim.version as version
+    here = Path(version.__file__).resolve().parent
+    files = [here / m for m in version.SIM_MODULES]
+    assert version.simulator_version() == "gran_sim-" + source_digest(files)[:12]
+    solver = (here / "solver.py").read_text()
+    assert "flip_ratio" in (here / "config.py").read_text()
+    assert solver.count("self.flip * (self.v[b, p] + dv_flip)") == 1
+    changed = tmp_path / "solver.py"
+    changed.write_text(solver.replace("self.flip * (self.v[b, p] + dv_flip)",
+                                      "self.flip * (self.v[b, p] + 0.5 * dv_flip)"))
+    other = [changed if f.name == "solver.py" else f for f in files]
+    assert source_digest(other) != source_digest(files)
