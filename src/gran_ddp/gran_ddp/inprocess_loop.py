@@ -59,11 +59,13 @@ class LoopResult:
 
 
 def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
-                    mode: str = "mpc", threads: int = 1) -> LoopResult:
+                    mode: str = "mpc", threads: int = 1, steps: int | None = None
+                    ) -> LoopResult:
     """One closed loop of ``mode`` ("open_loop", "feedback" or "mpc") toward ``target`` (a
     Target or a target file with its simulator config and seed in ``meta``), planned with
     ``cfg`` on ``model`` (horizon: the target's controlled steps, so that the final frame is
-    the target's); ``threads``: Taichi CPU threads. Raises TargetError when the target
+    the target's; ``steps``: fewer controlled steps, as ``closed_loop --steps``);
+    ``threads``: Taichi CPU threads. Raises TargetError when the target
     records no simulator config or the simulator does not reproduce its initial frames."""
     from gran_ddp.controller import ClosedLoopController
     from gran_model.stacked_state import box_coordinate
@@ -93,7 +95,11 @@ def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
         raise TargetError(f"target {target.name!r}: the simulator does not reproduce its "
                           "initial frames (config or seed differ from the target's)")
     cfg = config_for_mode(cfg, mode)  # as ddp_node: the mode's control weight
-    if target.reference_accels is not None and len(target.reference_accels) != cfg.horizon:
+    if steps is not None:
+        if steps < 1:
+            raise ValueError(f"steps = {steps} must be >= 1")
+        cfg = replace(cfg, horizon=int(steps))
+    elif target.reference_accels is not None and len(target.reference_accels) != cfg.horizon:
         cfg = replace(cfg, horizon=int(len(target.reference_accels)))  # ends at its frame
     result, _, _ = plan(model, target, cfg)
     ctrl = ClosedLoopController(model, cfg, mode=mode)
