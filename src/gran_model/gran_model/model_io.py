@@ -131,20 +131,22 @@ def _dataset_sim_version(info: Any) -> str | None:
 def check_sim_version(meta: dict[str, Any], strict: bool = False) -> str | None:
     """Compare the model's training-data simulator version with the installed gran_sim.
 
-    Returns a message when they differ or the model predates versioning (no "sim_version"
-    key), else None; warns (UserWarning) with it, or raises ModelLoadError when strict.
+    Returns a message when they differ (a version this simulator reproduces bit for bit,
+    gran_sim.version.COMPATIBLE_VERSIONS, is no difference) or the model predates versioning
+    (no "sim_version" key), else None; warns (UserWarning) with it, or raises
+    ModelLoadError when strict.
     Models trained on unversioned data (sim_version null, e.g. synthetic) and machines
     without gran_sim are not checked.
     """
     try:
-        from gran_sim.version import simulator_version
+        from gran_sim.version import is_compatible, simulator_version
     except ImportError:
         return None
     current = simulator_version()
     if "sim_version" not in meta:
         msg = (f"model {meta.get('model_id')} records no simulator version (trained before "
                f"versioning); this simulator is {current}: retrain on a regenerated dataset")
-    elif meta["sim_version"] is None or meta["sim_version"] == current:
+    elif meta["sim_version"] is None or is_compatible(meta["sim_version"]):
         return None
     else:
         msg = (f"model {meta.get('model_id')} was trained on data of simulator "

@@ -17,6 +17,15 @@ from pathlib import Path
 
 SIM_MODULES = ("solver.py", "materials.py", "config.py")
 
+# Earlier versions whose simulations this code reproduces bit for bit with their configs
+# (the hash is conservative: it changes with any code, also code a default config does not
+# run). A version enters only with a check: test_version.py re-simulates the committed
+# preset targets, made by that code, from their own motion and requires equality.
+COMPATIBLE_VERSIONS = {
+    "gran_sim-d08de9fa2f5c": "adds the optional FLIP blend solver.flip_ratio; the default "
+                             "(flip_ratio = 0, APIC) does not run it",
+}
+
 
 def _strip_docstrings(tree: ast.AST) -> ast.AST:
     for node in ast.walk(tree):
@@ -36,6 +45,12 @@ def source_digest(paths: list[Path]) -> str:
         h.update(path.name.encode())
         h.update(ast.dump(tree, include_attributes=False).encode())
     return h.hexdigest()
+
+
+def is_compatible(version: str | None) -> bool:
+    """True if data of simulator ``version`` are what this simulator produces: the same
+    version or one of :data:`COMPATIBLE_VERSIONS`."""
+    return version == simulator_version() or version in COMPATIBLE_VERSIONS
 
 
 @lru_cache(maxsize=1)
