@@ -23,7 +23,10 @@ guard projects each command onto it (the closest admissible acceleration, |a| <=
   at rest within tolerance after the last command; at the last command |v'| <= v_tol'.
 
 Priority when the two cannot both hold (a box already outside, or too fast to stop): |a| <=
-u_max always, then the workspace, then the terminal speed. Plain Python floats; the
+u_max always, then the workspace, then the terminal speed. A box inside the workspace but
+not inside its margin (the plant's rounding can leave it 1e-14 m past a bound the guard
+aimed at) is guarded on the workspace without the margin; only a box outside that too is
+pushed back at u_max. Plain Python floats; the
 controller applies it to every planned command (open loop, feedback, MPC) and reports how
 often it acted.
 """
@@ -102,15 +105,13 @@ class BoxGuard:
                              f"margin_v = {self.margin_v} m/s")
 
     # -- the admissible sets -------------------------------------------------------------
-    def _right_ok(self, b: float, v: float, a: float) -> bool:
+    def _right_ok(self, b: float, v: float, a: float, margin: float) -> bool:
         b1, v1, _, hi = _frame_extent(b, v, a, self.T)
-        return max(hi, braking_extent(b1, v1, self.u_max, self.T)[1]) \
-            <= self.x_max - self.margin_x
+        return max(hi, braking_extent(b1, v1, self.u_max, self.T)[1]) <= self.x_max - margin
 
-    def _left_ok(self, b: float, v: float, a: float) -> bool:
+    def _left_ok(self, b: float, v: float, a: float, margin: float) -> bool:
         b1, v1, lo, _ = _frame_extent(b, v, a, self.T)
-        return min(lo, braking_extent(b1, v1, self.u_max, self.T)[0]) \
-            >= self.x_min + self.margin_x
+        return min(lo, braking_extent(b1, v1, self.u_max, self.T)[0]) >= self.x_min + margin
 
     def _bisect(self, ok, lo: float, hi: float, want_high: bool, iters: int = 40) -> float:
         """Boundary of a monotone predicate on [lo, hi]: the largest ok a (want_high, ok(lo)
@@ -123,18 +124,21 @@ class BoxGuard:
                 hi = mid
         return lo if want_high else hi
 
-    def workspace_interval(self, b: float, v: float) -> tuple[float, float] | None:
-        """Admissible accelerations [a_lo, a_hi] for the workspace from box position b [m]
-        and velocity v [m/s]; None if no |a| <= u_max keeps the box viable."""
+    def workspace_interval(self, b: float, v: float, margin: float | None = None
+                           ) -> tuple[float, float] | None:
+        """Admissible accelerations [a_lo, a_hi] for the workspace shrunk by ``margin`` [m]
+        (default margin_x) from box position b [m] and velocity v [m/s]; None if no
+        |a| <= u_max keeps the box viable."""
+        m = self.margin_x if margin is None else margin
         u = self.u_max
         lo, hi = -u, u
         if self.x_max is not None:
-            right = lambda a: self._right_ok(b, v, a)  # noqa: E731
+            right = lambda a: self._right_ok(b, v, a, m)  # noqa: E731
             if not right(-u):
                 return None
             hi = u if right(u) else self._bisect(right, -u, u, want_high=True)
         if self.x_min is not None:
-            left = lambda a: self._left_ok(b, v, a)  # noqa: E731
+            left = lambda a: self._left_ok(b, v, a, m)  # noqa: E731
             if not left(u):
                 return None
             lo = -u if left(-u) else self._bisect(left, -u, u, want_high=False)
@@ -157,9 +161,14 @@ class BoxGuard:
         u = self.u_max
         a0 = min(max(float(a), -u), u)
         out, active = a0, ""
-        ws = None if self.x_min is None and self.x_max is None \
-            else self.workspace_interval(b, v)
-        if ws is None and (self.x_min is not None or self.x_max is not None):
+        bounded = self.x_min is not None or self.x_max is not None
+        ws = self.workspace_interval(b, v) if bounded else None
+        if ws is None and bounded:
+            # the margin is the guard's own buffer: a box inside the workspace but (by the
+            # rounding of the plant's integration) not inside the margin keeps the full
+            # workspace and so the terminal speed, instead of being pushed at u_max
+            ws = self.workspace_interval(b, v, margin=0.0)
+        if ws is None and bounded:
             # not viable: brake toward the inside as hard as allowed
             mid = 0.5 * ((self.x_min if self.x_min is not None else b)
                          + (self.x_max if self.x_max is not None else b))

@@ -53,6 +53,21 @@ def test_not_viable_brakes_inward():
     assert GUARD.apply(-3.0, 0.15, -0.2, 30).a == 8.0
 
 
+def test_a_box_on_the_margin_keeps_the_terminal_speed():
+    """The suite's osc_1p5hz_large MPC run: the guard landed the box on x_min + margin, the
+    plant's rounding left it 2.3e-14 m below, at rest, one command left. Inside the workspace
+    it must be guarded without the margin (a small command, |v_N| <= 0.02 m/s), not pushed
+    inward at u_max (that ended the run at 0.133 m/s)."""
+    r = GUARD.apply(-3.316, 0.20099999999997725, 1.9e-10, 1)
+    b1, v1 = _step(0.20099999999997725, 1.9e-10, r.a)
+    assert abs(v1) <= 0.02 and b1 >= 0.2, (r, b1, v1)
+    assert abs(r.a) < 1.2, r
+    # just outside the margin with commands left: stays inside and can still stop
+    r = GUARD.apply(-8.0, 0.2009, -0.01, 5)
+    b1, v1 = _step(0.2009, -0.01, r.a)
+    assert braking_extent(b1, v1, 8.0, T)[0] >= 0.2 and abs(r.a) < 8.0, r
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_random_plans_end_at_rest_inside_the_workspace(seed):
     """Random nominal commands from random viable starts: with the guard, every frame stays

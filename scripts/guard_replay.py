@@ -1,0 +1,64 @@
+"""Replay every box-guard action of a suite through another BoxGuard implementation.
+
+  python scripts/guard_replay.py --suite runs/reproduce/suite --old OLD_box_guard.py
+
+For each run, the guarded steps logged by ddp_node ("step N: box guard (...): A -> B") are
+re-applied from the bag's box states (b = (p_k + p_{k-1}) / 2, v = (p_k - p_{k-1}) / T on the
+box coordinates p = x + (T/2) v_x, as gran_ddp.controller does) by the guard of this tree and
+by the one in OLD; runs where the two give different commands are printed. A run with no
+differing guarded step gets the same commands from both guards (an unguarded command is
+admissible for both: the margined workspace is tried first in each).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import importlib.util
+import os
+import re
+import sys
+
+PAT = re.compile(r"step (\d+): box guard \((\w+)\): (-?[\d.]+) -> (-?[\d.]+)")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--suite", required=True)
+    p.add_argument("--old", required=True, help="path of the other box_guard.py")
+    p.add_argument("--last-step", type=int, default=94)
+    a = p.parse_args()
+    from gran_common import topics
+    from gran_common.bagio import read_messages
+    from gran_ddp.box_guard import BoxGuard
+
+    spec = importlib.util.spec_from_file_location("old_guard", a.old)
+    old_mod = importlib.util.module_from_spec(spec)
+    sys.modules["old_guard"] = old_mod  # dataclasses look their module up
+    spec.loader.exec_module(old_mod)
+    T = 1 / 60
+    kw = dict(T=T, u_max=8.0, x_min=0.2, x_max=0.8, terminal_speed=0.02)
+    new, old = BoxGuard(**kw), old_mod.BoxGuard(**kw)
+    n, differ = 0, {}
+    for d in sorted(glob.glob(os.path.join(a.suite, "runs", "*"))):
+        st = {}
+        for topic, _, _, msg in read_messages(os.path.join(d, "bag")):
+            if topic == topics.BOX_STATE:
+                st[msg.step] = (msg.x, msg.vx)
+        with open(os.path.join(d, "logs", "ddp.log")) as fh:
+            for line in fh:
+                m = PAT.search(line)
+                if not m:
+                    continue
+                s, u = int(m.group(1)), float(m.group(3))
+                p1 = st[s][0] + 0.5 * T * st[s][1]
+                p0 = st[s - 1][0] + 0.5 * T * st[s - 1][1]
+                b, v, rem = 0.5 * (p1 + p0), (p1 - p0) / T, a.last_step - s + 1
+                n += 1
+                if abs(old.apply(u, b, v, rem).a - new.apply(u, b, v, rem).a) > 1e-12:
+                    differ.setdefault(os.path.basename(d), []).append(s)
+    print(f"{n} guarded steps; runs whose guarded commands differ: {differ or 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
