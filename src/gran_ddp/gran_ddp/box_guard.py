@@ -25,7 +25,7 @@ guard projects each command onto it (the closest admissible acceleration, |a| <=
 Priority when the two cannot both hold (a box already outside, or too fast to stop): |a| <=
 u_max always, then the workspace, then the terminal speed. A box inside the workspace but
 not inside its margin (the plant's rounding can leave it 1e-14 m past a bound the guard
-aimed at) is guarded on the workspace without the margin; only a box outside that too is
+aimed at) is guarded on the workspace shrunk by 1 um only; only a box outside that too is
 pushed back at u_max. Plain Python floats; the
 controller applies it to every planned command (open loop, feedback, MPC) and reports how
 often it acted.
@@ -83,7 +83,8 @@ class BoxGuard:
     """Hard box limits of an episode. ``T`` [s] frame time; ``u_max`` [m/s^2]; ``x_min``,
     ``x_max`` [m] workspace of the box position (None: unbounded side); ``terminal_speed``
     [m/s] (None: none); ``margin_x`` [m] and ``margin_v`` [m/s] keep the guard strictly
-    inside the limits (floating point, the settling tolerance of the scores)."""
+    inside the limits (floating point, the settling tolerance of the scores);
+    ``margin_x_floor`` [m] is the workspace margin where ``margin_x`` cannot be kept."""
 
     T: float
     u_max: float
@@ -92,6 +93,7 @@ class BoxGuard:
     terminal_speed: float | None = None
     margin_x: float = 1e-3
     margin_v: float = 2e-3
+    margin_x_floor: float = 1e-6  # [m] the fallback margin: far above rounding (1e-14 m)
 
     def __post_init__(self) -> None:
         if not (self.T > 0 and self.u_max > 0):
@@ -165,9 +167,10 @@ class BoxGuard:
         ws = self.workspace_interval(b, v) if bounded else None
         if ws is None and bounded:
             # the margin is the guard's own buffer: a box inside the workspace but (by the
-            # rounding of the plant's integration) not inside the margin keeps the full
-            # workspace and so the terminal speed, instead of being pushed at u_max
-            ws = self.workspace_interval(b, v, margin=0.0)
+            # rounding of the plant's integration) not inside the margin keeps the workspace
+            # shrunk by margin_x_floor only, and so the terminal speed, instead of being
+            # pushed at u_max
+            ws = self.workspace_interval(b, v, margin=self.margin_x_floor)
         if ws is None and bounded:
             # not viable: brake toward the inside as hard as allowed
             mid = 0.5 * ((self.x_min if self.x_min is not None else b)

@@ -60,12 +60,12 @@ def test_a_box_on_the_margin_keeps_the_terminal_speed():
     inward at u_max (that ended the run at 0.133 m/s)."""
     r = GUARD.apply(-3.316, 0.20099999999997725, 1.9e-10, 1)
     b1, v1 = _step(0.20099999999997725, 1.9e-10, r.a)
-    assert abs(v1) <= 0.02 and b1 >= 0.2, (r, b1, v1)
+    assert abs(v1) <= 0.02 and b1 >= 0.2 + 5e-7, (r, b1, v1)
     assert abs(r.a) < 1.2, r
     # just outside the margin with commands left: stays inside and can still stop
     r = GUARD.apply(-8.0, 0.2009, -0.01, 5)
     b1, v1 = _step(0.2009, -0.01, r.a)
-    assert braking_extent(b1, v1, 8.0, T)[0] >= 0.2 and abs(r.a) < 8.0, r
+    assert braking_extent(b1, v1, 8.0, T)[0] >= 0.2 + 5e-7 and abs(r.a) < 8.0, r
 
 
 @pytest.mark.parametrize("seed", range(4))
