@@ -134,7 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         w = make_windows(red, model.history)
     C, H = model.history, a.horizon
     ep = red[0]
-    res: dict[str, object] = {"threads": a.threads, "horizon": H, "config":
+    from gran_common.threads import resolve_threads
+
+    res: dict[str, object] = {"threads": resolve_threads(a.threads), "horizon": H, "config":
                               model.config.to_dict(), "state_dim": model.state_dim,
                               "parameters": sum(p.numel() for p in model.parameters())}
     box = np.concatenate([ep.box, np.repeat(ep.box[-1:], max(0, C + 1 + H - ep.num_frames), 0)])

@@ -63,7 +63,7 @@ def table(model: dict, ddp: dict) -> str:
                    else "**Jacobian target below the floor**")
         lines.append(
             f"| arithmetic floor of the new path at the measured float32 GEMM peak "
-            f"({model['gemm_gflops_peak']:.0f} GFLOP/s, {model.get('threads', 1)} thread): "
+            f"({model['gemm_gflops_peak']:.0f} GFLOP/s, the run's thread policy): "
             f"step {model['step_mflop']:.1f} MFLOP, Jacobians {model['jacobians_gflop']:.1f} "
             f"GFLOP | - | {1e3 * model['step_ms_floor']:.3g} us; "
             f"{1e3 * model['jacobians_s_floor']:.3g} ms | - | targets 200 us; 50 ms | "
