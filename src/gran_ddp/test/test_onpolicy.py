@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_suite import make_tiny_suite
 
 from gran_common.engine import LocalEngine
 from gran_ddp.onpolicy import (
@@ -32,28 +33,11 @@ CFG = OnPolicyConfig(rounds=2, fine_tune_epochs=1, max_iterations=2)
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    from gran_ddp.target_suite import write_suite
-    from gran_model.data import load_dataset
-    from gran_model.training import TrainConfig, train
-    from gran_sim.config import SimConfig
-    from gran_sim.dataset import generate
-    from gran_sim.design import get_design
-
-    root = tmp_path_factory.mktemp("onpolicy")
-    cfg = SimConfig().with_overrides(scene={"n_particles": 120}).replace(
-        controlled_steps=STEPS)
-    generate(root / "data", get_design("small")[:2], cfg, "small", batch_size=2,
-             command="test")
     specs = [MotionSpec("tune_tiny", "push", 1, {"a1": 3.0, "n1": 5, "n2": 3}, 0.35, 301,
                         "tuning", "tiny push to +x"),
              MotionSpec("eval_tiny", "push", -1, {"a1": 3.0, "n1": 5, "n2": 3}, 0.40, 302,
                         "eval", "tiny push to -x")]
-    write_suite(root / "suite", cfg, specs, batch_size=2, min_rest=10)
-    episodes, info = load_dataset(root / "data")
-    train(episodes, TrainConfig(num_modes=4, num_box_particles=6, latent=16, mlp_hidden=16,
-                                mp_steps=1, epochs=2, batch_size=32, threads=1),
-          root / "model", dataset_info=info, progress=False)
-    return root
+    return make_tiny_suite(tmp_path_factory.mktemp("onpolicy"), specs, STEPS)
 
 
 class _Interrupted(Exception):
