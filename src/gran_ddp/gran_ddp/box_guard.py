@@ -163,21 +163,21 @@ class BoxGuard:
         u = self.u_max
         a0 = min(max(float(a), -u), u)
         out, active = a0, ""
-        bounded = self.x_min is not None or self.x_max is not None
-        ws = self.workspace_interval(b, v) if bounded else None
-        if ws is None and bounded:
+        lo, hi = -u, u
+        if self.x_min is not None or self.x_max is not None:
             # the margin is the guard's own buffer: a box inside the workspace but (by the
             # rounding of the plant's integration) not inside the margin keeps the workspace
             # shrunk by margin_x_floor only, and so the terminal speed, instead of being
             # pushed at u_max
-            ws = self.workspace_interval(b, v, margin=self.margin_x_floor)
-        if ws is None and bounded:
-            # not viable: brake toward the inside as hard as allowed
-            mid = 0.5 * ((self.x_min if self.x_min is not None else b)
-                         + (self.x_max if self.x_max is not None else b))
-            out, active = (u if b + v * self.T < mid else -u), "workspace"
-            return GuardResult(out, out != float(a), active)
-        lo, hi = ws if ws is not None else (-u, u)
+            ws = self.workspace_interval(b, v) or self.workspace_interval(
+                b, v, margin=self.margin_x_floor)
+            if ws is None:
+                # not viable: brake toward the inside as hard as allowed
+                mid = 0.5 * ((self.x_min if self.x_min is not None else b)
+                             + (self.x_max if self.x_max is not None else b))
+                out, active = (u if b + v * self.T < mid else -u), "workspace"
+                return GuardResult(out, out != float(a), active)
+            lo, hi = ws
         if not lo <= out <= hi:
             out, active = min(max(out, lo), hi), "workspace"
         term = self.terminal_interval(v, remaining)
