@@ -24,7 +24,7 @@ import numpy as np
 from gran_ddp.planner import PlannerConfig, config_for_mode, plan
 from gran_ddp.targets import Target, TargetError, load_target
 
-__all__ = ["LoopResult", "run_closed_loop"]
+__all__ = ["LoopResult", "Scene", "run_closed_loop", "start_scene"]
 
 
 @dataclass(frozen=True)
@@ -69,31 +69,12 @@ def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
     records no simulator config or the simulator does not reproduce its initial frames."""
     from gran_ddp.controller import ClosedLoopController
     from gran_model.stacked_state import box_coordinate
-    from gran_sim.config import SimConfig
-    from gran_sim.solver import Simulator
-    from gran_sim.ti_backend import ensure_taichi
 
     t0 = time.perf_counter()
     target = target if isinstance(target, Target) else load_target(target)
-    if "config" not in target.meta or "seed" not in target.meta:
-        raise TargetError(f"target {target.name!r} records no simulator config and seed "
-                          "(made by `ros2 run gran_ddp make_targets`?)")
-    sim_cfg = SimConfig.from_dict(target.meta["config"])
     C = int(model.history)
-    if sim_cfg.settle_frames != C + 1:
-        raise TargetError(f"target {target.name!r}: settle_frames = {sim_cfg.settle_frames}, "
-                          f"the model needs C+1 = {C + 1}")
-    dt = float(sim_cfg.solver.frame_dt)
-    ensure_taichi("cpu", threads)
-    sim = Simulator(sim_cfg, arch="cpu", batch=1, widths=[target.box_width])
-    frames = [sim.reset(int(target.meta["seed"]))]
-    for _ in range(C):
-        frames.append(sim.step(0.0))
-    init = np.stack([f.positions for f in frames])
-    if target.initial_positions is None or init.shape != target.initial_positions.shape or \
-            np.max(np.abs(init - target.initial_positions)) > 1e-6:
-        raise TargetError(f"target {target.name!r}: the simulator does not reproduce its "
-                          "initial frames (config or seed differ from the target's)")
+    scene = start_scene(target, C, threads)
+    frames, dt = scene.frames, scene.dt
     cfg = config_for_mode(cfg, mode)  # as ddp_node: the mode's control weight
     if steps is not None:
         if steps < 1:
@@ -120,7 +101,7 @@ def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
         safe += cmd.source != "plan"
         u = float(cmd.u[0])
         accel.append(u)
-        frames.append(sim.step(u))
+        frames.append(scene.sim.step(u))
         step += 1
         observe(step)
     final = frames[-1]
@@ -132,3 +113,47 @@ def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
         box_x_max=float(box_x.max()), peak_u=float(np.max(np.abs(accel[C:]), initial=0.0)),
         plan_cost=float(result.cost), seconds=time.perf_counter() - t0, safe_commands=safe,
         accel=np.asarray(accel), final_positions=np.asarray(final.positions))
+
+
+@dataclass
+class Scene:
+    """A target's scene started in the simulator: ``sim`` (gran_sim.solver.Simulator, batch
+    1), ``frames`` (gran_sim Frames 0..start, the target's initial frames), ``config``
+    (its SimConfig), ``dt`` frame time [s]."""
+
+    sim: Any
+    frames: list
+    config: Any
+    dt: float
+
+
+def start_scene(target: Target, history: int, threads: int = 1,
+                start: int | None = None) -> Scene:
+    """Start ``target``'s scene (its recorded config, box width and seed) and advance it
+    ``start`` (default C = ``history``) zero commands; ``threads``: Taichi CPU threads.
+    Raises TargetError when the target records no config or seed, its settle_frames is not
+    the model's C+1, or the simulator does not reproduce its initial frames (another config,
+    seed or simulator)."""
+    from gran_sim.config import SimConfig
+    from gran_sim.solver import Simulator
+    from gran_sim.ti_backend import ensure_taichi
+
+    if "config" not in target.meta or "seed" not in target.meta:
+        raise TargetError(f"target {target.name!r} records no simulator config and seed "
+                          "(made by `ros2 run gran_ddp make_targets`?)")
+    cfg = SimConfig.from_dict(target.meta["config"])
+    C = int(history)
+    if cfg.settle_frames != C + 1:
+        raise TargetError(f"target {target.name!r}: settle_frames = {cfg.settle_frames}, "
+                          f"the model needs C+1 = {C + 1}")
+    ensure_taichi("cpu", threads)
+    sim = Simulator(cfg, arch="cpu", batch=1, widths=[target.box_width])
+    frames = [sim.reset(int(target.meta["seed"]))]
+    for _ in range(C if start is None else int(start)):
+        frames.append(sim.step(0.0))
+    init = np.stack([f.positions for f in frames])
+    if target.initial_positions is None or init.shape != target.initial_positions.shape or \
+            np.max(np.abs(init - target.initial_positions)) > 1e-6:
+        raise TargetError(f"target {target.name!r}: the simulator does not reproduce its "
+                          "initial frames (config or seed differ from the target's)")
+    return Scene(sim, frames, cfg, float(cfg.solver.frame_dt))

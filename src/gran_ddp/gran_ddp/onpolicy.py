@@ -236,20 +236,19 @@ def simulate_plan(task: ExecutionTask) -> dict[str, np.ndarray]:
     feedback [N] the feedback part of each command [m/s^2]). Raises OnPolicyError when the
     simulator does not reproduce the target's initial frames (another config or seed)."""
     from gran_ddp.execution import PlanExecutor, StoredPlan
+    from gran_ddp.inprocess_loop import start_scene
     from gran_model.stacked_state import StackedLayout, box_coordinate
-    from gran_sim.config import SimConfig
-    from gran_sim.solver import Simulator, wall_points
-    from gran_sim.ti_backend import ensure_taichi
+    from gran_sim.solver import wall_points
 
     target = load_target(task.target_file)
     p = _load_plan(task.plan_file)
-    cfg = SimConfig.from_dict(target.meta["config"])
     C = int(task.history)
-    if cfg.settle_frames != C + 1:
-        raise OnPolicyError(f"target {target.name!r}: settle_frames = {cfg.settle_frames}, the "
-                            f"model needs C+1 = {C + 1}")
-    dt = float(cfg.solver.frame_dt)
     start = int(p["start_step"])
+    try:
+        scene = start_scene(target, C, task.threads, start)
+    except TargetError as err:
+        raise OnPolicyError(str(err)) from None
+    sim, frames, cfg, dt = scene.sim, scene.frames, scene.config, scene.dt
     K_uprev = p["K_uprev"] if "K_uprev" in p else None
     u_prev = p["u_prev"] if "u_prev" in p else None
     plan = StoredPlan(U=p["U"], X=p["X"], K=p["K"], start_step=start, K_uprev=K_uprev,
@@ -258,18 +257,7 @@ def simulate_plan(task: ExecutionTask) -> dict[str, np.ndarray]:
     ex = PlanExecutor(task.mode, control_dim=1, u_lower=-task.u_max, u_upper=task.u_max,
                       layout=layout, dt=dt)
     ex.set_plan(plan)
-    ensure_taichi("cpu", task.threads)
-    sim = Simulator(cfg, arch="cpu", batch=1, widths=[target.box_width])
-    frames = [sim.reset(int(target.meta["seed"]))]
-    accel: list[float] = []
-    for _ in range(start):
-        frames.append(sim.step(0.0))
-        accel.append(0.0)
-    init = np.stack([f.positions for f in frames])
-    if init.shape != target.initial_positions.shape or \
-            np.max(np.abs(init - target.initial_positions)) > 1e-6:
-        raise OnPolicyError(f"target {target.name!r}: the simulator does not reproduce its "
-                            f"initial frames (config or seed differ from the target's)")
+    accel: list[float] = [0.0] * start
     z_of: dict[int, np.ndarray] = {}
     fb = []
     for s in range(start, start + plan.horizon):
