@@ -229,6 +229,56 @@ def make_windows(episodes: Sequence[ReducedEpisode], history: int) -> Windows:
     )
 
 
+@dataclass
+class Sequences:
+    """Stacked training sequences for the unrolled (multi-step) loss (numpy, float64).
+
+    Attributes:
+        z: [S, C+1+K, m, 2] reduced coordinates of frames t-C-1 .. t+K-1 (the first C+1 are
+            the input history, the last K the labels of the K unrolled steps).
+        box: [S, C+1+K, 2] box coordinates of the same frames (given, never predicted).
+        u: [S, K] commands of steps t-1 .. t+K-2 (m/s^2).
+        episode: [S] index of the sequence's episode in the list it was built from.
+        frame: [S] t, the first predicted frame.
+    """
+
+    z: np.ndarray
+    box: np.ndarray
+    u: np.ndarray
+    episode: np.ndarray
+    frame: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.u.shape[0])
+
+
+def make_sequences(episodes: Sequence[ReducedEpisode], history: int, steps: int,
+                   stride: int = 1) -> Sequences:
+    """Sequences of `steps` consecutive predicted frames, first frames t = C+1, C+1+stride,
+    ... while t + steps - 1 <= F - 1 (an episode shorter than C+1+steps gives none)."""
+    C, K = int(history), int(steps)
+    if C < 2:
+        raise ValueError(f"history C must be >= 2 (box acceleration needs 3 frames), got {C}")
+    if K < 1 or stride < 1:
+        raise ValueError(f"steps ({steps}) and stride ({stride}) must be >= 1")
+    zs, bs, us, ei, fr = [], [], [], [], []
+    for i, ep in enumerate(episodes):
+        ts = np.arange(C + 1, ep.num_frames - K + 1, int(stride))
+        if ts.size == 0:
+            continue
+        idx = ts[:, None] + np.arange(-C - 1, K)[None, :]
+        zs.append(ep.z[idx])
+        bs.append(ep.box[idx])
+        us.append(ep.accel[ts[:, None] - 1 + np.arange(K)[None, :]])
+        ei.append(np.full(ts.shape, i))
+        fr.append(ts)
+    if not zs:
+        raise ValueError(f"make_sequences: no episode has the C+1+K = {C + 1 + K} frames a "
+                         f"{K}-step sequence needs")
+    return Sequences(np.concatenate(zs), np.concatenate(bs), np.concatenate(us),
+                     np.concatenate(ei), np.concatenate(fr))
+
+
 def split_episodes(
     ids: Sequence[str], val_fraction: float = 0.1, seed: int = 0
 ) -> tuple[list[int], list[int]]:

@@ -56,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grad-clip", type=float, default=d.grad_clip)
     g.add_argument("--noise", type=float, default=d.noise_scale,
                    help="random-walk noise, fraction of the per-mode velocity std")
+    g.add_argument("--rollout-steps", type=int, default=d.rollout_steps,
+                   help="K: steps unrolled in the training loss (1: one-step loss)")
+    g.add_argument("--rollout-stride", type=int, default=d.rollout_stride,
+                   help="frames between the first frames of the K-step training sequences")
     g.add_argument("--val-fraction", type=float, default=d.val_fraction)
     g.add_argument("--split-seed", type=int, default=d.split_seed)
     g.add_argument("--seed", type=int, default=d.seed)
@@ -77,7 +81,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         per_mode_types=not a.shared_type, wall_sampling=a.wall_sampling, epochs=a.epochs,
         batch_size=a.batch_size, lr=a.lr,
         lr_final=a.lr_final, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
-        noise_scale=a.noise, val_fraction=a.val_fraction, split_seed=a.split_seed,
+        noise_scale=a.noise, rollout_steps=a.rollout_steps, rollout_stride=a.rollout_stride,
+        val_fraction=a.val_fraction, split_seed=a.split_seed,
         seed=a.seed, eval_every=a.eval_every, patience=a.patience,
         max_val_episodes=a.max_val_episodes, ridge=a.ridge, threads=a.threads,
         device=a.device,

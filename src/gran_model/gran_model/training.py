@@ -11,6 +11,11 @@ Training noise (as GNS): a random walk on the positions of the input history, wi
 per-step std noise_scale * vel_std / sqrt(C) per mode and axis (so the last frame's noise
 has std noise_scale * vel_std); the label is corrected for the velocity noise only:
 a_target = z_{k+1} - 2 (z_k + n_k) + (z_{k-1} + n_{k-1}) + n_k.
+Unrolled loss (rollout_steps K > 1, beyond the paper): the model is fed its own predictions
+for K steps from the noisy history (boxes and commands given) and the loss is the mean over
+the K steps of the position error to z + n_k in units of acc_std, back-propagated through
+the whole unroll; step 0 is the one-step loss above. It trains what the planner uses, the
+model's rollouts, on sequences whose first frames are `rollout_stride` frames apart.
 
 Output directory: model.pt + metadata.json (model_io), checkpoint.pt (resume),
 train_log.csv, loss.png, rollout.png, pca_variance.png, linear_baseline.npz.
@@ -45,9 +50,11 @@ import torch
 from gran_model.baselines import LinearDynamics
 from gran_model.data import (
     ReducedEpisode,
+    Sequences,
     Windows,
     as_episode,
     episode_frame_dt,
+    make_sequences,
     make_windows,
     reduce_episode,
     split_episodes,
@@ -87,6 +94,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float = 1.0  # max gradient norm (0: off)
     noise_scale: float = 0.1
+    rollout_steps: int = 1  # K: steps unrolled in the training loss (1: one-step GNS loss)
+    rollout_stride: int = 1  # frames between the first frames of the K-step sequences
     val_fraction: float = 0.1
     split_seed: int = 0
     seed: int = 0
@@ -106,6 +115,9 @@ class TrainConfig:
             raise ValueError(f"lr and lr_final must be > 0, got {self.lr}, {self.lr_final}")
         if self.noise_scale < 0:
             raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
+        if self.rollout_steps < 1 or self.rollout_stride < 1:
+            raise ValueError(f"rollout_steps ({self.rollout_steps}) and rollout_stride "
+                             f"({self.rollout_stride}) must be >= 1")
         if self.eval_every < 1 or self.patience < 1:
             raise ValueError("eval_every and patience must be >= 1")
         if self.device != "cpu" and not self.device.startswith("cuda"):
@@ -147,6 +159,25 @@ class TrainResult:
     val_ids: list[str] = field(default_factory=list)
 
 
+class _SeqTensors:
+    """K-step training sequences (data.Sequences) as tensors on the training device, with the
+    fields of _Tensors the epoch loop indexes: z_hist [S, C+1, m, 2], box_hist [S, C+1+K, 2],
+    u [S, K], z_next [S, K, m, 2] (labels of the K steps), bp, ep."""
+
+    def __init__(self, q: Sequences, history: int, box_particles: np.ndarray,
+                 device: str) -> None:
+        def t(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(x, dtype=torch.float32, device=device)
+        C = int(history)
+        self.z_hist, self.z_next = t(q.z[:, :C + 1]), t(q.z[:, C + 1:])
+        self.box_hist, self.u = t(q.box), t(q.u)
+        self.bp = t(box_particles)
+        self.ep = torch.as_tensor(q.episode, dtype=torch.long, device=device)
+
+    def __len__(self) -> int:
+        return int(self.u.shape[0])
+
+
 class _Tensors:
     """Training windows as tensors on the training device."""
 
@@ -182,6 +213,58 @@ class _Forward(torch.nn.Module):
     def forward(self, z_hist: torch.Tensor, box_hist: torch.Tensor, u: torch.Tensor,
                 bp: torch.Tensor) -> torch.Tensor:
         return self.gns.normalised_acceleration(z_hist, box_hist, u, bp)
+
+
+class _Unroll(torch.nn.Module):
+    """K steps of the model fed its own predictions, as forward() (one call, so that
+    DistributedDataParallel sees one forward per backward)."""
+
+    def __init__(self, gns: GNS) -> None:
+        super().__init__()
+        self.gns = gns
+
+    def forward(self, z_hist: torch.Tensor, box_seq: torch.Tensor, u_seq: torch.Tensor,
+                bp: torch.Tensor) -> torch.Tensor:
+        """z_hist [B, C+1, m, 2], box_seq [B, C+1+K, 2], u_seq [B, K], bp [B, n_b, 2] ->
+        predicted z of the K steps [B, K, m, 2]."""
+        C1 = z_hist.shape[1]
+        out = []
+        for j in range(u_seq.shape[1]):
+            z_next = self.gns(z_hist, box_seq[:, j:j + C1], u_seq[:, j], bp)
+            out.append(z_next)
+            z_hist = torch.cat([z_hist[:, 1:], z_next[:, None]], dim=1)
+        return torch.stack(out, dim=1)
+
+
+def _unrolled_train_loss(forward: torch.nn.Module, gns: GNS, z_hist: torch.Tensor,
+                         box_seq: torch.Tensor, u_seq: torch.Tensor, z_seq: torch.Tensor,
+                         bp: torch.Tensor, noise_scale: float, generator: torch.Generator,
+                         dist_info: DistInfo) -> tuple[torch.Tensor, torch.Tensor]:
+    """The K-step loss: mean over the K steps of ((z_hat_j - z_j - n) / acc_std)^2, the
+    model unrolled from the (noisy) history on its own predictions and given boxes and
+    commands; n is the noise of the last history frame (0 without noise), so step 0 is the
+    one-step loss of _loss (the same label correction) and later steps add the rollout error
+    in units of the acceleration label. Shapes: z_hist [B, C+1, m, 2], box_seq
+    [B, C+1+K, 2], u_seq [B, K], z_seq [B, K, m, 2]; returns (loss, this rank's share of
+    the global-batch mean) as _train_loss."""
+    if noise_scale > 0:
+        C = z_hist.shape[1] - 1
+        std = noise_scale * gns.vel_std / math.sqrt(C)
+        steps = torch.randn(z_hist[:, 1:].shape, generator=generator,
+                            device=z_hist.device) * std
+        noise = torch.cat([torch.zeros_like(z_hist[:, :1]), torch.cumsum(steps, dim=1)], 1)
+        z_in, target = z_hist + noise, z_seq + noise[:, -1:]
+    else:
+        z_in, target = z_hist, z_seq
+    if dist_info.world == 1:
+        pred = forward(z_in, box_seq, u_seq, bp)
+        loss = torch.mean(((pred - target) / gns.acc_std) ** 2)
+        return loss, loss.detach()
+    rows = slice(dist_info.rank, None, dist_info.world)
+    pred = forward(z_in[rows], box_seq[rows], u_seq[rows], bp[rows])
+    sq = torch.sum(((pred - target[rows]) / gns.acc_std) ** 2)
+    share = sq / (target[0].numel() * target.shape[0])
+    return share * dist_info.world, share.detach()
 
 
 @dataclass(frozen=True)
@@ -465,9 +548,16 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
                              f"differs from the training config in {diff}")
         model.load_state_dict(init_model.state_dict())
     model.to(dev)
-    train_t = _Tensors(train_w, np.stack([r.box_particles for r in train_red]), dev)
+    train_bp = np.stack([r.box_particles for r in train_red])
+    train_t = _Tensors(train_w, train_bp, dev)
     val_t = _Tensors(val_w, np.stack([r.box_particles for r in val_red]), dev)
-    forward: torch.nn.Module = _Forward(gns)
+    unrolled = cfg.rollout_steps > 1
+    # the batches of the optimisation: one-step windows, or K-step sequences (unrolled loss)
+    batches: _Tensors | _SeqTensors = train_t
+    if unrolled:
+        batches = _SeqTensors(make_sequences(train_red, cfg.history, cfg.rollout_steps,
+                                             cfg.rollout_stride), cfg.history, train_bp, dev)
+    forward: torch.nn.Module = _Unroll(gns) if unrolled else _Forward(gns)
     if dist_info.world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
@@ -482,6 +572,8 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
     val_ids = [prep["ids"][i] for i in prep["val_idx"]]
     data_key = {"train_ids": train_ids, "val_ids": val_ids,
                 "num_train_windows": len(train_w), "pca_mean_sum": float(pca.mean.sum())}
+    if unrolled:
+        data_key["num_train_sequences"] = len(batches)
 
     start_epoch, step, best, best_epoch, bad = 0, 0, math.inf, -1, 0
     rows: list[dict[str, float]] = []
@@ -498,7 +590,9 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
             raise ValueError(f"{ckpt_path}: checkpoint was made on other data or another "
                              f"split; remove it or train into a new directory")
         if ckpt.get("config") != cfg.to_dict():
-            changed = {k for k, v in cfg.to_dict().items() if ckpt["config"].get(k) != v}
+            default = TrainConfig().to_dict()  # a key added since the checkpoint: its default
+            changed = {k for k, v in cfg.to_dict().items()
+                       if ckpt["config"].get(k, default[k]) != v}
             if changed - {"epochs", "patience", "threads", "max_val_episodes", "eval_every"}:
                 raise ValueError(f"{ckpt_path}: config differs from the checkpoint in "
                                  f"{sorted(changed)}")
@@ -519,6 +613,7 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
                      "val_episodes": val_ids,
                      "val_is_train": prep["val_idx"] == prep["train_idx"],
                      "num_train_windows": len(train_w), "num_val_windows": len(val_w),
+                     "num_train_sequences": len(batches) if unrolled else None,
                      "init_model": None if init_model is None else init_model.model_id},
         "dataset": dict(dataset_info or {}),
         "command_line": command_line,
@@ -534,7 +629,7 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
         plot_cumulative_variance(pca, out / "pca_variance.png")
 
     t0 = time.perf_counter()
-    n = len(train_t)
+    n = len(batches)
     end_epoch = cfg.epochs if max_epochs is None else min(cfg.epochs, start_epoch + max_epochs)
     stopped_early = False
     state = {"best": best, "best_epoch": best_epoch, "bad": bad, "step": step}
@@ -583,10 +678,11 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
         t_opt = time.perf_counter()
         for s in range(0, n, cfg.batch_size):
             idx = perm[s: s + cfg.batch_size]
-            loss, share = _train_loss(forward, gns, train_t.z_hist[idx], train_t.box_hist[idx],
-                                      train_t.u[idx], train_t.z_next[idx],
-                                      train_t.bp[train_t.ep[idx]], cfg.noise_scale, gen,
-                                      dist_info)
+            step_loss = _unrolled_train_loss if unrolled else _train_loss
+            loss, share = step_loss(forward, gns, batches.z_hist[idx], batches.box_hist[idx],
+                                    batches.u[idx], batches.z_next[idx],
+                                    batches.bp[batches.ep[idx]], cfg.noise_scale, gen,
+                                    dist_info)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
