@@ -50,7 +50,8 @@ class ClosedLoopController:
         self.guard_counts: dict[str, int] = {}
         self.executor = PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max,
                                      u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
-                                     brake_time=brake_time, replan_interval=replan_interval)
+                                     brake_time=brake_time, replan_interval=replan_interval,
+                                     feedback_gain=cfg.feedback_gain)
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # the installed or last re-planned result and its start step (MPC warm start)
         self.last_result: tuple[ILQRResult | None, int] = (None, 0)

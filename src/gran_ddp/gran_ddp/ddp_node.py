@@ -53,6 +53,8 @@ SPECS = [
     ParamSpec("control_weight", 0.1, "[s^4/m^2] R of open_loop and feedback plans", 0.0, 1e6),
     ParamSpec("mpc_control_weight", 0.03, "[s^4/m^2] R of the mpc mode's plan and re-plans "
               "(chosen on the tuning targets, results/tuning)", 0.0, 1e6),
+    ParamSpec("feedback_gain", 1.0, "scale of the plan's feedback K (X - X_bar) in the "
+              "feedback and mpc modes (1: the LQR gains, 0: open loop)", 0.0, 100.0),
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
@@ -110,7 +112,8 @@ def main(args: list[str] | None = None) -> int:
             self.cfg = with_overrides(
                 PlannerConfig(horizon=self.p["horizon"], max_iterations=self.p["max_iterations"],
                               mpc_iterations=self.p["mpc_iterations"], u_max=self.p["u_max"],
-                              mpc_control_weight=self.p["mpc_control_weight"]),
+                              mpc_control_weight=self.p["mpc_control_weight"],
+                              feedback_gain=self.p["feedback_gain"]),
                 control=self.p["control_weight"])
             self.ctrl = self.make_controller(self.model, self.p["mode"])
             self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,

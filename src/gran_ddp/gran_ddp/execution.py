@@ -11,8 +11,9 @@ the command of global step s uses plan index ``i = s - start_step``). Modes:
   ``replan_interval`` steps (:meth:`PlanExecutor.due_for_replan`) from the warm start
   :meth:`PlanExecutor.warm_start` and installs the new plan with :meth:`set_plan`.
 
-Every command is clipped to ``[u_lower, u_upper]``. The feedback term can be limited to
-``max_feedback`` (elementwise magnitude) against model mismatch.
+Every command is clipped to ``[u_lower, u_upper]``. Against model mismatch the feedback term
+can be scaled by ``feedback_gain`` (1: the plan's gains) and then limited to ``max_feedback``
+(elementwise magnitude).
 
 Safe command policy: without a usable plan (none set, step outside its horizon, measured
 state of the wrong shape or not finite, or a non-finite result), the executor returns the
@@ -106,6 +107,7 @@ class PlanExecutor:
         brake_time: float = 0.1,
         max_feedback: float | None = None,
         replan_interval: int = 1,
+        feedback_gain: float = 1.0,
     ) -> None:
         try:
             self.mode = ExecutionMode(mode)
@@ -124,10 +126,13 @@ class PlanExecutor:
             raise ValueError(f"max_feedback must be >= 0 or None, got {max_feedback}")
         if replan_interval < 1:
             raise ValueError(f"replan_interval must be >= 1, got {replan_interval}")
+        if not (np.isfinite(feedback_gain) and feedback_gain >= 0):
+            raise ValueError(f"feedback_gain must be finite and >= 0, got {feedback_gain}")
         self.layout = layout
         self.dt = float(dt)
         self.brake_time = float(brake_time)
         self.max_feedback = max_feedback
+        self.feedback_gain = float(feedback_gain)
         self.replan_interval = int(replan_interval)
         self.plan: StoredPlan | None = None
         self.last_u: np.ndarray | None = None  # command returned for the previous step
@@ -228,6 +233,8 @@ class PlanExecutor:
                 u_prev = self.last_u if (self.last_u is not None
                                          and self.last_step == step - 1) else u_bar_prev
                 fb = fb + plan.K_uprev[i] @ (u_prev - u_bar_prev)
+            if self.feedback_gain != 1.0:
+                fb = self.feedback_gain * fb
             if self.max_feedback is not None:
                 fb = np.clip(fb, -self.max_feedback, self.max_feedback)
         u = ff + fb

@@ -48,6 +48,10 @@ class PlannerConfig:
     # along its plan and it can leave the trust region that R = 0.1 keeps for open loop and
     # feedback. Chosen on the tuning targets only (`ros2 run gran_ddp tune`, results/tuning).
     mpc_control_weight: float | None = 0.03
+    # Scale of the feedback term K (X - X_bar) in the feedback and mpc modes (1: the plan's
+    # LQR gains; 0: open loop). The gains are exact for the model, so against the plant a
+    # smaller scale trades disturbance rejection for less amplified model error.
+    feedback_gain: float = 1.0
     # Hard constraints (gran_ddp.al_ilqr). max_iterations / mpc_iterations then cap the inner
     # line searches over all outer iterations.
     terminal_speed: float | None = 0.02   # [m/s] |v_N| bound; None: no terminal constraint
@@ -77,6 +81,8 @@ class PlannerConfig:
                 np.isfinite(self.mpc_control_weight) and self.mpc_control_weight >= 0):
             raise ValueError(f"mpc_control_weight = {self.mpc_control_weight} must be finite "
                              "and >= 0 s^4/m^2, or None")
+        if not (np.isfinite(self.feedback_gain) and self.feedback_gain >= 0):
+            raise ValueError(f"feedback_gain = {self.feedback_gain} must be finite and >= 0")
         if self.al_inner_iterations < 1:
             raise ValueError(f"al_inner_iterations = {self.al_inner_iterations} must be >= 1")
 

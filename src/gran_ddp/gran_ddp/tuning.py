@@ -30,7 +30,8 @@ __all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
-    "mpc_control_weight",)
+    "mpc_control_weight", "feedback_gain")
+PLANNER_NAMES = ("mpc_control_weight", "feedback_gain")  # PlannerConfig fields, not weights
 
 
 def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
@@ -64,10 +65,8 @@ def setting_config(setting: dict[str, float]) -> Any:
     cfg = PlannerConfig()
     if "control" in setting:
         cfg = replace(cfg, mpc_control_weight=None)
-    if "mpc_control_weight" in setting:
-        cfg = replace(cfg, mpc_control_weight=setting["mpc_control_weight"])
-    return with_overrides(cfg, **{k: v for k, v in setting.items()
-                                  if k != "mpc_control_weight"})
+    cfg = replace(cfg, **{k: setting[k] for k in PLANNER_NAMES if k in setting})
+    return with_overrides(cfg, **{k: v for k, v in setting.items() if k not in PLANNER_NAMES})
 
 
 _MODEL: Any = None

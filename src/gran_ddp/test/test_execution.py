@@ -69,6 +69,38 @@ def test_command_parts_and_clipping():
     assert abs(limited.command(0, res.X[0] + np.array([100.0, 0.0])).feedback[0]) == 0.01
 
 
+def test_feedback_gain_scales_the_feedback_term():
+    """feedback_gain g: u = U_bar + g K (X - X_bar), before max_feedback; g = 0 is open loop;
+    a negative or non-finite gain is refused (PlanExecutor and PlannerConfig)."""
+    from gran_ddp.planner import PlannerConfig
+
+    dyn, x0, res = _plan()
+    dx = np.array([0.3, -0.2])
+    full = PlanExecutor("feedback")
+    full.set_plan(res, start_step=0)
+    ref = full.command(4, res.X[4] + dx)
+    for g in (0.0, 0.5):
+        ex = PlanExecutor("feedback", feedback_gain=g)
+        ex.set_plan(res, start_step=0)
+        cmd = ex.command(4, res.X[4] + dx)
+        np.testing.assert_allclose(cmd.feedback, g * ref.feedback, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(cmd.u, res.U[4] + g * ref.feedback, rtol=0, atol=1e-15)
+    capped = PlanExecutor("feedback", feedback_gain=0.5, max_feedback=1e-3)
+    capped.set_plan(res, start_step=0)
+    assert abs(capped.command(4, res.X[4] + 100 * dx).feedback[0]) == 1e-3
+    zero = PlanExecutor("feedback", feedback_gain=0.0)
+    zero.set_plan(res, start_step=5)
+    ol = PlanExecutor("open_loop")
+    ol.set_plan(res, start_step=5)
+    x_dist = x0 + np.array([0.2, -0.3])
+    np.testing.assert_array_equal(_execute(zero, dyn, x_dist)[0], _execute(ol, dyn, x_dist)[0])
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="feedback_gain"):
+            PlanExecutor("feedback", feedback_gain=bad)
+        with pytest.raises(ValueError, match="feedback_gain"):
+            PlannerConfig(feedback_gain=bad)
+
+
 def test_safe_command_brakes_box_and_handles_bad_input():
     L = StackedLayout(num_modes=2, history=2)
     dt = 1 / 60

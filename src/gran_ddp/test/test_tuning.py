@@ -157,3 +157,6 @@ def test_mode_configs_and_sweep_settings():
     own = setting_config({"mpc_control_weight": 0.02})
     assert config_for_mode(own, "mpc").weights.control == 0.02
     assert config_for_mode(own, "open_loop").weights.control == cfg.weights.control
+    gain = setting_config({"feedback_gain": 0.5, "control": 0.05})
+    assert gain.feedback_gain == 0.5 and gain.weights.control == 0.05
+    assert PlannerConfig().feedback_gain == 1.0
