@@ -25,7 +25,7 @@ TOL = 1e-5  # relative, on every logged train and validation loss
 
 DRIVER = r'''
 import json, os, sys
-out, report = sys.argv[1], sys.argv[2]
+out, report, K = sys.argv[1], sys.argv[2], int(sys.argv[3])
 rank = int(os.environ.get("RANK", "0"))
 writes = []
 if rank != 0:
@@ -49,7 +49,8 @@ eps = make_synthetic_episodes(num_episodes=4, num_particles=40, hidden_modes=3, 
                               seed=3)
 cfg = TrainConfig(num_modes=4, num_box_particles=6, latent=16, mlp_hidden=16, mp_steps=1,
                   type_embedding=4, epochs=6, batch_size=16, eval_every=2, patience=50,
-                  max_val_episodes=1, threads=1, val_fraction=0.25)
+                  max_val_episodes=1, threads=1, val_fraction=0.25, rollout_steps=K,
+                  rollout_stride=2)
 res = train(eps, cfg, out, progress=False)
 json.dump({"rank": rank, "writes": writes, "model_id": res.model_id},
           open(f"{report}.{rank}.json", "w"))
@@ -82,18 +83,19 @@ def loopback_netns() -> list[str] | None:
 
 
 @pytest.mark.timeout(400)
-def test_two_process_ddp_matches_one_process(tmp_path):
+@pytest.mark.parametrize("steps", [1, 3])  # the one-step loss and the 3-step unrolled loss
+def test_two_process_ddp_matches_one_process(tmp_path, steps):
     netns = loopback_netns()
     if netns is None:
         pytest.skip("needs `unshare --net` (root) to keep torchrun's store on loopback")
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER)
     one, two = tmp_path / "one", tmp_path / "two"
-    run([sys.executable, str(driver), str(one), str(tmp_path / "r1")], tmp_path)
+    run([sys.executable, str(driver), str(one), str(tmp_path / "r1"), str(steps)], tmp_path)
     run([*netns, sys.executable, "-m", "torch.distributed.run", "--nnodes", "1",
          "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
          "--master-port", str(free_loopback_port()),
-         str(driver), str(two), str(tmp_path / "r2")], tmp_path)
+         str(driver), str(two), str(tmp_path / "r2"), str(steps)], tmp_path)
     a, b = losses(one), losses(two)
     assert len(a) == len(b) == 4  # epochs 0, 2, 4, 6
     for (ta, va), (tb, vb) in zip(a, b):
