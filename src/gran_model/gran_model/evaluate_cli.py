@@ -7,12 +7,14 @@ ridge model of the reduced dynamics). Writes OUT/evaluation.json, evaluation.md,
 Episodes (--split, matched by episode id against the model's metadata): "heldout" (default,
 every episode not used for fitting: the validation split plus episodes the model never
 saw), "val" (the validation split used for early stopping), "unseen" (in neither split),
-"train", or "all".
+"train", or "all"; --match keeps ids matching a glob, --unseen-by drops the training
+episodes of other models (to compare models on episodes none of them saw).
 """
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,6 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=("heldout", "val", "unseen", "train", "all"),
                    default="heldout", help="which episodes to evaluate (see above)")
     p.add_argument("--limit", type=int, default=None, help="evaluate at most N episodes")
+    p.add_argument("--match", action="append", default=[], metavar="GLOB",
+                   help="keep only episodes whose id matches one of these globs "
+                        "(e.g. 'pl*' for the planner design, 'onpolicy-*')")
+    p.add_argument("--unseen-by", action="append", default=[], metavar="MODEL",
+                   help="also drop the training episodes of this model directory (compare "
+                        "models on episodes none of them was trained on)")
     p.add_argument("--no-baselines", action="store_true", help="evaluate only the model")
     p.add_argument("--ridge", type=float, default=1e-6,
                    help="lambda of the linear baseline if it must be refitted")
@@ -61,7 +69,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             "unseen": lambda i: i not in train_ids and i not in val_ids,
             "train": lambda i: i in train_ids, "all": lambda i: True}[args.split]
     selection = [e for e in episodes if keep(e.episode_id)]
-    note = (f"split '{args.split}': {len(selection)} of {len(episodes)} episodes"
+    note = f"split '{args.split}'"
+    if args.match:
+        selection = [e for e in selection
+                     if any(fnmatch.fnmatchcase(e.episode_id, g) for g in args.match)]
+        note += f", ids matching {' or '.join(args.match)}"
+    for other in args.unseen_by:
+        try:
+            other_model = load_model(other)
+        except ModelLoadError as exc:
+            print(f"evaluate: error: --unseen-by {other}: {exc}", file=sys.stderr)
+            return 2
+        trained = set(other_model.metadata.get("training", {}).get("train_episodes", []))
+        selection = [e for e in selection if e.episode_id not in trained]
+        note += f", unseen by {Path(other).name} ({other_model.model_id})"
+    note = (f"{note}: {len(selection)} of {len(episodes)} episodes"
             + ("" if same else " (manifest differs from the one trained on)"))
     if args.limit is not None:
         selection = selection[: args.limit]

@@ -172,6 +172,21 @@ def test_cli_train_and_evaluate(tmp_path, capsys):
     assert set(report["models"]) == {"gnn"}
     assert evaluate_main(["--model", str(model_dir), "--data", str(data), "--split",
                           "unseen"]) == 2  # every episode was used
+    ids = meta["training"]["train_episodes"]
+    one_char = f"{ids[1][:-1]}[{ids[1][-1]}]"  # a glob that matches ids[1] only
+    assert evaluate_main(["--model", str(model_dir), "--data", str(data), "--split", "all",
+                          "--match", ids[0], "--match", one_char, "--no-baselines",
+                          "--out", str(tmp_path / "ev2")]) == 0
+    report = json.loads((tmp_path / "ev2" / "evaluation.json").read_text())
+    assert report["episodes"] == ids[:2]
+    # --unseen-by the same model: only its validation episodes are left
+    assert evaluate_main(["--model", str(model_dir), "--data", str(data), "--split", "all",
+                          "--unseen-by", str(model_dir), "--no-baselines",
+                          "--out", str(tmp_path / "ev3")]) == 0
+    report = json.loads((tmp_path / "ev3" / "evaluation.json").read_text())
+    assert report["episodes"] == meta["training"]["val_episodes"]
+    assert evaluate_main(["--model", str(model_dir), "--data", str(data),
+                          "--unseen-by", str(tmp_path / "missing")]) == 2
     assert train_main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
     assert evaluate_main(["--model", str(tmp_path / "missing"), "--data", str(data)]) == 2
     assert "error" in capsys.readouterr().err
