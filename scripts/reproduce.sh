@@ -13,7 +13,8 @@
 #                             the repository's results/ (SPLICE_README=1/0 overrides)
 #   ENGINE [local] WORKERS [2] engine and parallel cases / dataset workers (local or ray)
 #   MODES ["open_loop feedback mpc"]
-#   DESIGN [default]          dataset design (default: the paper's 324 episodes)
+#   DESIGN [augmented]        dataset design (augmented: the paper's 324 sinusoids + 96
+#                             planner-like episodes, the reference model's; default: the 324)
 #   DATASET_ARGS [""]         extra generate_dataset arguments (--limit, --set ...)
 #   TRAIN_ARGS [models/reference.args]  gran_model train arguments
 #   EVAL_ARGS [""]            extra gran_model evaluate arguments
@@ -32,7 +33,7 @@ RESULTS="$(realpath -m "${RESULTS:-$ROOT/results}")"
 ENGINE="${ENGINE:-local}"
 WORKERS="${WORKERS:-2}"
 MODES="${MODES:-open_loop feedback mpc}"
-DESIGN="${DESIGN:-default}"
+DESIGN="${DESIGN:-augmented}"
 DATASET_ARGS="${DATASET_ARGS:-}"
 TRAIN_ARGS="${TRAIN_ARGS:-$(cat "$ROOT/models/reference.args" 2>/dev/null || true)}"
 EVAL_ARGS="${EVAL_ARGS:-}"

@@ -23,10 +23,14 @@ guard projects each command onto it (the closest admissible acceleration, |a| <=
   at rest within tolerance after the last command; at the last command |v'| <= v_tol'.
 
 Priority when the two cannot both hold (a box already outside, or too fast to stop): |a| <=
-u_max always, then the workspace, then the terminal speed. A box inside the workspace but
-not inside its margin (the plant's rounding can leave it 1e-14 m past a bound the guard
-aimed at) is guarded on the workspace shrunk by 1 um only; only a box outside that too is
-pushed back at u_max. Plain Python floats; the
+u_max always, then the workspace, then the terminal speed. A box that is viable but not with
+the full margin (the guard aimed at the margin and the plant's rounding left it 1e-14 m
+past, or an earlier frame used up part of it) is guarded on the workspace shrunk by the
+largest margin in [0, margin_x] that is still viable (bisection), so the margin left is never
+given away: a fixed fallback margin let the guard aim at that smaller margin, rounding then
+left the box past it too, and the box at rest was pushed at u_max on the last command (0.133
+m/s; test_box_guard's wall-seeking runs with rounding noise). Only a box that is not viable
+even on the bare workspace is pushed back at u_max. Plain Python floats; the
 controller applies it to every planned command (open loop, feedback, MPC) and reports how
 often it acted.
 """
@@ -83,8 +87,8 @@ class BoxGuard:
     """Hard box limits of an episode. ``T`` [s] frame time; ``u_max`` [m/s^2]; ``x_min``,
     ``x_max`` [m] workspace of the box position (None: unbounded side); ``terminal_speed``
     [m/s] (None: none); ``margin_x`` [m] and ``margin_v`` [m/s] keep the guard strictly
-    inside the limits (floating point, the settling tolerance of the scores);
-    ``margin_x_floor`` [m] is the workspace margin where ``margin_x`` cannot be kept."""
+    inside the limits (floating point, the settling tolerance of the scores); where
+    ``margin_x`` cannot be kept, the largest viable margin is (see the module docstring)."""
 
     T: float
     u_max: float
@@ -93,7 +97,6 @@ class BoxGuard:
     terminal_speed: float | None = None
     margin_x: float = 1e-3
     margin_v: float = 2e-3
-    margin_x_floor: float = 1e-6  # [m] the fallback margin: far above rounding (1e-14 m)
 
     def __post_init__(self) -> None:
         if not (self.T > 0 and self.u_max > 0):
@@ -146,6 +149,23 @@ class BoxGuard:
             lo = -u if left(-u) else self._bisect(left, -u, u, want_high=False)
         return (lo, hi) if lo <= hi else None
 
+    def largest_viable_margin(self, b: float, v: float, iters: int = 40) -> float | None:
+        """The largest margin m in [0, margin_x] [m] for which workspace_interval(b, v, m)
+        exists (viability is monotone in m; bisection to margin_x / 2^iters), None if the box
+        is not viable on the bare workspace."""
+        if self.workspace_interval(b, v, margin=0.0) is None:
+            return None
+        lo, hi = 0.0, self.margin_x
+        if self.workspace_interval(b, v, margin=hi) is not None:
+            return hi
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            if self.workspace_interval(b, v, margin=mid) is not None:
+                lo = mid
+            else:
+                hi = mid
+        return lo
+
     def terminal_interval(self, v: float, remaining: int) -> tuple[float, float] | None:
         """Admissible accelerations for the terminal speed with ``remaining`` >= 1 commands
         left including this one; None if there is no terminal constraint."""
@@ -165,12 +185,12 @@ class BoxGuard:
         out, active = a0, ""
         lo, hi = -u, u
         if self.x_min is not None or self.x_max is not None:
-            # the margin is the guard's own buffer: a box inside the workspace but (by the
-            # rounding of the plant's integration) not inside the margin keeps the workspace
-            # shrunk by margin_x_floor only, and so the terminal speed, instead of being
-            # pushed at u_max
-            ws = self.workspace_interval(b, v) or self.workspace_interval(
-                b, v, margin=self.margin_x_floor)
+            # the margin is the guard's own buffer: a box viable only with less of it keeps
+            # the largest margin it can (and so the terminal speed) instead of being pushed
+            ws = self.workspace_interval(b, v)
+            if ws is None:
+                m = self.largest_viable_margin(b, v)
+                ws = None if m is None else self.workspace_interval(b, v, margin=m)
             if ws is None:
                 # not viable: brake toward the inside as hard as allowed
                 mid = 0.5 * ((self.x_min if self.x_min is not None else b)

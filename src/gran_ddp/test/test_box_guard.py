@@ -96,6 +96,42 @@ def test_random_plans_end_at_rest_inside_the_workspace(seed):
     assert violations_unguarded > 25
 
 
+def test_wall_seeking_runs_with_rounding_keep_the_terminal_speed():
+    """Commands that push toward the right wall at 2.4-8 m/s^2 until the end, from starts
+    that can still stop in time, with 1e-14 m of noise on every frame's position (the plant's
+    rounding): the box stays inside and ends at |v_N| <= 0.02 m/s. With a fixed fallback
+    margin (the previous guard) the box was aimed at that margin, rounding left it past, and
+    the last command pushed it at u_max: 43 of these 665 runs ended at 0.133 m/s (as the
+    feedback_gain = 0.5 tuning run on tune_push_pos did)."""
+    rng = np.random.default_rng(0)
+    runs = 0
+    for _ in range(700):
+        n = int(rng.integers(2, 40))
+        b, v = rng.uniform(0.6, 0.79), rng.uniform(0.0, 0.6)
+        viable = abs(v) <= 0.018 + (n - 1) * T * 8.0 and GUARD.workspace_interval(b, v)
+        for k in range(n):
+            r = GUARD.apply(8.0 * rng.uniform(0.3, 1.0), b, v, n - k)
+            b, v = _step(b, v, r.a)
+            b += rng.normal() * 1e-14
+            assert not viable or b <= 0.8, (n, k, b, v)
+        if viable:
+            runs += 1
+            assert abs(v) <= 0.02 + 1e-12, (n, b, v)
+    assert runs == 665
+
+
+def test_largest_viable_margin():
+    """The margin the guard keeps when margin_x is lost: a box resting 0.4 mm from the wall
+    keeps 0.4 mm (to bisection precision), one past the wall has none."""
+    m = GUARD.largest_viable_margin(0.8 - 4e-4, 0.0)
+    assert m == pytest.approx(4e-4, abs=1e-12)
+    assert GUARD.largest_viable_margin(0.5, 0.0) == GUARD.margin_x
+    assert GUARD.largest_viable_margin(0.8 + 1e-9, 0.0) is None
+    r = GUARD.apply(3.0, 0.8 - 4e-4, 0.0, 10)  # pushing outward: held (about) where it is
+    b1, v1 = _step(0.8 - 4e-4, 0.0, r.a)
+    assert braking_extent(b1, v1, 8.0, T)[1] <= 0.8 - 4e-4 + 1e-12 and r.active == "workspace"
+
+
 def test_bad_limits_are_refused():
     with pytest.raises(ValueError, match="must be > 0"):
         BoxGuard(T=0.0, u_max=8.0)
