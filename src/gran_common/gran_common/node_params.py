@@ -84,20 +84,40 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
     `errors`; the code of a SystemExit raised by the node, e.g. when its episode is done).
     `threads` > 1 spins a MultiThreadedExecutor (callback groups of the node run in
     parallel, e.g. a long plan beside the state handling)."""
+    import signal
     import sys
+    import threading
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import (
+        ExternalShutdownException,
+        MultiThreadedExecutor,
+        SingleThreadedExecutor,
+    )
+    # A Ctrl-C during the start-up is remembered as well as raised: code in the start-up that
+    # swallows the KeyboardInterrupt (a broad except in a library) cannot lose it.
+    interrupted: list[int] = []
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_sigint)
     rclpy.init(args=args)
+    # The executor exists before the node is built: rclpy's signal handler only notifies the
+    # executors that exist, so a Ctrl-C / SIGTERM during a long start-up (loading a model,
+    # compiling TorchScript or Taichi) was lost and the node then spun on (found by
+    # tests/test_fuzz_nodes.py); now spin() sees the pending signal and raises at once.
+    executor = (MultiThreadedExecutor(num_threads=threads) if threads > 1
+                else SingleThreadedExecutor())
     node = None
     try:
         node = make_node()
-        if threads > 1:
-            executor = MultiThreadedExecutor(num_threads=threads)
-            executor.add_node(node)
-            executor.spin()
-        else:
-            rclpy.spin(node)
+        if interrupted:
+            raise KeyboardInterrupt
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as done:
@@ -114,6 +134,7 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     finally:
+        executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
