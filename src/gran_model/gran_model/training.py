@@ -248,11 +248,7 @@ def _unrolled_train_loss(forward: torch.nn.Module, gns: GNS, z_hist: torch.Tenso
     [B, C+1+K, 2], u_seq [B, K], z_seq [B, K, m, 2]; returns (loss, this rank's share of
     the global-batch mean) as _train_loss."""
     if noise_scale > 0:
-        C = z_hist.shape[1] - 1
-        std = noise_scale * gns.vel_std / math.sqrt(C)
-        steps = torch.randn(z_hist[:, 1:].shape, generator=generator,
-                            device=z_hist.device) * std
-        noise = torch.cat([torch.zeros_like(z_hist[:, :1]), torch.cumsum(steps, dim=1)], 1)
+        noise = _history_noise(gns, z_hist, noise_scale, generator)
         z_in, target = z_hist + noise, z_seq + noise[:, -1:]
     else:
         z_in, target = z_hist, z_seq
@@ -324,15 +320,21 @@ def _train_loss(forward: torch.nn.Module, gns: GNS, z_hist: torch.Tensor,
     return share * dist_info.world, share.detach()
 
 
+def _history_noise(gns: GNS, z_hist: torch.Tensor, noise_scale: float,
+                   generator: torch.Generator | None) -> torch.Tensor:
+    """Random walk on the history [B, C+1, m, 2]: zero at the oldest frame, per-step std
+    noise_scale * vel_std / sqrt(C) (module docstring)."""
+    C = z_hist.shape[1] - 1
+    std = noise_scale * gns.vel_std / math.sqrt(C)  # [m, 2]
+    steps = torch.randn(z_hist[:, 1:].shape, generator=generator, device=z_hist.device) * std
+    return torch.cat([torch.zeros_like(z_hist[:, :1]), torch.cumsum(steps, dim=1)], 1)
+
+
 def _noisy_inputs(gns: GNS, z_hist: torch.Tensor, z_next: torch.Tensor, noise_scale: float,
                   generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
     """(input history with random-walk noise [B, C+1, m, 2], normalised label [B, m, 2])."""
     if noise_scale > 0:
-        C = z_hist.shape[1] - 1
-        std = noise_scale * gns.vel_std / math.sqrt(C)  # [m, 2]
-        steps = torch.randn(z_hist[:, 1:].shape, generator=generator,
-                            device=z_hist.device) * std
-        noise = torch.cat([torch.zeros_like(z_hist[:, :1]), torch.cumsum(steps, dim=1)], 1)
+        noise = _history_noise(gns, z_hist, noise_scale, generator)
         z_noisy = z_hist + noise
         target = z_next + noise[:, -1] - 2.0 * z_noisy[:, -1] + z_noisy[:, -2]
     else:
