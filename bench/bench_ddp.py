@@ -149,12 +149,17 @@ def _coprocess_plan(system, cost, x0, N, opts, count: int, seconds: float) -> fl
 
 
 def _closed_loop(model, args) -> dict:
-    """Closed-loop MPC episode in this process against the simulator's own episode."""
+    """Closed-loop MPC episodes in this process against the simulator's own steps: the
+    baseline RTI (each tick from the measured state, after it arrived) and the pipelined RTI
+    (each tick prepared from the model's prediction on a worker thread while the simulator
+    steps; gran_ddp.controller)."""
     try:
         from gran_sim.config import SimConfig
         from gran_sim.solver import Simulator
     except ImportError as exc:
         return {"closed_loop_error": str(exc)}
+    from concurrent.futures import ThreadPoolExecutor
+
     from gran_ddp.controller import ClosedLoopController
     from gran_ddp.planner import PlannerConfig, plan
     from gran_ddp.targets import load_target
@@ -173,37 +178,58 @@ def _closed_loop(model, args) -> dict:
 
     sim.reset(0)
     frames = [sim.step(0.0) for _ in range(C + 1)]
-    ctrl = ClosedLoopController(model, cfg, mode="mpc")
+    first = ClosedLoopController(model, cfg, mode="mpc")
     for j, fr in enumerate(frames):
-        ctrl.add_state(j, *observe(fr))
-    x0 = ctrl.stacked(C)
-    res, _, _ = plan(model, target, cfg, x0=x0)
-    ctrl.install(res, start_step=C, target=target)
-    applied = []
-    in_sim = 0.0
-    t0 = time.perf_counter()
-    for step in range(C, C + res.horizon):
-        cmd = ctrl.command(step)
-        applied.append(float(cmd.u[0]))
-        ts = time.perf_counter()
-        frame = sim.step(float(cmd.u[0]))
-        in_sim += time.perf_counter() - ts
-        ctrl.add_state(step + 1, *observe(frame))
-    loop_s = time.perf_counter() - t0
+        first.add_state(j, *observe(fr))
+    res, _, _ = plan(model, target, cfg, x0=first.stacked(C))
+
+    def episode(**options) -> dict:
+        ctrl = ClosedLoopController(model, cfg, mode="mpc", **options)
+        sim.reset(0)
+        for j in range(C + 1):
+            ctrl.add_state(j, *observe(sim.step(0.0)))
+        ctrl.install(res, start_step=C, target=target)
+        applied, waits = [], []
+        in_sim = 0.0
+        t0 = time.perf_counter()
+        for step in range(C, C + res.horizon):
+            tw = time.perf_counter()
+            cmd = ctrl.command(step)
+            waits.append(time.perf_counter() - tw)
+            applied.append(float(cmd.u[0]))
+            ts = time.perf_counter()
+            frame = sim.step(float(cmd.u[0]))
+            in_sim += time.perf_counter() - ts
+            ctrl.add_state(step + 1, *observe(frame))
+        loop_s = time.perf_counter() - t0
+        ticks = [r.seconds for r in ctrl.replans]
+        return {"s": loop_s, "sim_s": in_sim, "ratio": loop_s / in_sim,
+                "tick_ms": 1e3 * statistics.mean(ticks) if ticks else 0.0,
+                "command_ms": 1e3 * statistics.mean(waits), "applied": applied}
+
+    base = episode(rti_pipeline=False)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rti_prepare") as pool:
+        new = episode(rti_pipeline=True, prepare_pool=pool)
     sim.reset(0)
     for _ in range(C + 1):
         sim.step(0.0)
     t0 = time.perf_counter()
-    for u in applied:
+    for u in new["applied"]:
         sim.step(u)
     sim_s = time.perf_counter() - t0
-    ticks = [r.seconds for r in ctrl.replans]
-    # ratio within the same time window (the load of a shared machine drifts): the loop
+    # ratios within the same time window (the load of a shared machine drifts): each loop
     # against its own simulator steps; the replay of the same commands is printed beside
-    return {"closed_loop_s": loop_s, "closed_loop_sim_s": in_sim,
-            "closed_loop_replay_sim_s": sim_s,
-            "closed_loop_ratio": loop_s / in_sim, "closed_loop_steps": len(applied),
-            "closed_loop_tick_ms": 1e3 * statistics.mean(ticks) if ticks else 0.0,
+    return {"closed_loop_s": new["s"], "closed_loop_sim_s": new["sim_s"],
+            "closed_loop_replay_sim_s": sim_s, "closed_loop_ratio": new["ratio"],
+            "closed_loop_steps": len(new["applied"]),
+            "closed_loop_tick_ms": new["tick_ms"],
+            "closed_loop_command_ms": new["command_ms"],
+            "closed_loop_s_baseline": base["s"], "closed_loop_sim_s_baseline": base["sim_s"],
+            "closed_loop_ratio_baseline": base["ratio"],
+            "closed_loop_tick_ms_baseline": base["tick_ms"],
+            "closed_loop_command_ms_baseline": base["command_ms"],
+            "closed_loop_max_command_change": float(np.max(np.abs(
+                np.subtract(new["applied"], base["applied"])))),
             "closed_loop_target": args.target}
 
 
@@ -318,11 +344,17 @@ def main(argv: list[str] | None = None) -> dict:
               f"{out['plan_s_new_with_coprocess']:10.3f} {out['coprocess_slowdown']:7.2f}x  "
               f"<= 3x ({'met' if out['coprocess_slowdown'] <= 3 else 'NOT met'})")
     if "closed_loop_ratio" in out:
-        print(f"{'closed-loop MPC episode vs sim [s]':34s} {out['closed_loop_sim_s']:10.3f} "
-              f"{out['closed_loop_s']:10.3f} {out['closed_loop_ratio']:7.2f}x  <= 2x "
-              f"({'met' if out['closed_loop_ratio'] <= 2 else 'NOT met'}; mean tick "
-              f"{out['closed_loop_tick_ms']:.1f} ms; simulator alone, replayed: "
+        print(f"{'closed-loop MPC episode / its sim':34s} "
+              f"{out['closed_loop_ratio_baseline']:9.2f}x {out['closed_loop_ratio']:9.2f}x "
+              f"{'':7s}  <= 2x ({'met' if out['closed_loop_ratio'] <= 2 else 'NOT met'}; "
+              f"episode {out['closed_loop_s_baseline']:.2f} / {out['closed_loop_s']:.2f} s, "
+              f"its simulator steps {out['closed_loop_sim_s_baseline']:.2f} / "
+              f"{out['closed_loop_sim_s']:.2f} s; replayed alone "
               f"{out['closed_loop_replay_sim_s']:.3f} s)")
+        print(f"{'  state -> command [ms]':34s} {out['closed_loop_command_ms_baseline']:10.1f} "
+              f"{out['closed_loop_command_ms']:10.1f}  (RTI compute per step "
+              f"{out['closed_loop_tick_ms_baseline']:.1f} / {out['closed_loop_tick_ms']:.1f} "
+              f"ms; baseline = unpipelined RTI, new = pipelined)")
     for name in variants:
         print(f"timings {name}: {out[f'plan_timings_{name}']}")
     print(f"RTI tick (mean) [s]: {out['mpc_tick_timings_new']}")

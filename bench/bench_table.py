@@ -103,7 +103,18 @@ def table(model: dict, ddp: dict) -> str:
                           ddp["plan_s_new_without_coprocess"], ddp["plan_s_new_with_coprocess"],
                           "slowdown <= 3x", ddp["coprocess_slowdown"] <= 3.0,
                           ratio=ddp["coprocess_slowdown"]))
-    if "closed_loop_ratio" in ddp:
+    if "closed_loop_ratio_baseline" in ddp:
+        lines.append(_row("closed-loop MPC episode / its own simulator steps, an RTI tick every "
+                          "step (baseline: each tick after the state arrives; new: pipelined, "
+                          "prepared beside the simulator)", ddp["closed_loop_ratio_baseline"],
+                          ddp["closed_loop_ratio"], "<= 2x", ddp["closed_loop_ratio"] <= 2.0,
+                          unit="x", ratio=ddp["closed_loop_ratio_baseline"]
+                          / ddp["closed_loop_ratio"]))
+        lines.append(_row("closed-loop MPC: state -> command latency, mean over the episode "
+                          "[ms]", ddp["closed_loop_command_ms_baseline"],
+                          ddp["closed_loop_command_ms"], "<= 50 ms",
+                          ddp["closed_loop_command_ms"] <= 50.0))
+    elif "closed_loop_ratio" in ddp:
         what = ("closed-loop MPC episode: its simulator steps / the whole episode with an "
                 "RTI tick every step [s]" if "closed_loop_replay_sim_s" in ddp else
                 "closed-loop MPC episode: the simulator alone (replay) / with an RTI tick "

@@ -1,7 +1,8 @@
 """The lock-step closed loop does not depend on timing: the same target, model and mode give
 bitwise-identical commands and terminal cloud whether or not the machine is busy.
 
-One MPC run (a real-time iteration every step) alone and one beside two CPU-bound
+One MPC run (a real-time iteration every step; also pipelined, each tick prepared on
+ddp_node's worker thread while the simulator steps) alone and one beside two CPU-bound
 co-processes (on the 2-core machines of this project: a load of 2 on top of the run); the
 bags' /gran/box_command accelerations and the simulator's last cloud must be equal bit for
 bit. (The simulator waits for each step's command in lock-step; the MPC tick runs inside the
@@ -30,10 +31,11 @@ pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
 BUSY = "import time\nt = time.time()\nwhile time.time() - t < 900:\n    pass\n"
 
 
-def _run(out: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+def _run(out: Path, extra: list[str]) -> tuple[np.ndarray, np.ndarray, dict]:
     res = subprocess.run(["ros2", "run", "gran_eval", "closed_loop", "--model", str(MODEL),
                           "--target", "example2", "--mode", "mpc", "--steps", str(STEPS),
-                          "--max-iterations", "4", "--no-evaluate", "--out", str(out)],
+                          "--max-iterations", "4", "--no-evaluate", "--out", str(out),
+                          *extra],
                          capture_output=True, text=True, env=node_env(), timeout=900)
     assert res.returncode == 0, f"{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     summary = json.loads((out / "summary.json").read_text())
@@ -50,11 +52,13 @@ def _run(out: Path) -> tuple[np.ndarray, np.ndarray, dict]:
     return np.array(cmds), np.asarray(last_cloud), summary
 
 
-def test_same_commands_alone_and_beside_busy_processes(tmp_path):
-    quiet = _run(tmp_path / "quiet")
+@pytest.mark.parametrize("pipeline", [False, True], ids=["rti", "rti_pipelined"])
+def test_same_commands_alone_and_beside_busy_processes(tmp_path, pipeline):
+    extra = ["--ddp-param", "rti_pipeline:=true"] if pipeline else []
+    quiet = _run(tmp_path / "quiet", extra)
     busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)]
     try:
-        loaded = _run(tmp_path / "loaded")
+        loaded = _run(tmp_path / "loaded", extra)
     finally:
         for p in busy:
             p.kill()

@@ -4,10 +4,24 @@ Keeps the projected states by step, stacks X_k from frames k-C..k, and for every
 the plan's range returns the command of gran_ddp.execution.PlanExecutor (open_loop,
 feedback, or mpc with a warm-started re-plan every `replan_interval` steps from the measured
 state). A step whose C+1 frames are incomplete gets the safe command with the reason.
+
+MPC with the real-time iteration (``mpc_scheme="rti"``) can be pipelined (``rti_pipeline``),
+as in Diehl, Bock and Schloeder 2005: the *preparation* of step k+1 (shift, backward pass,
+rollouts and re-linearisation of gran_ddp.rti, from the model's prediction x_pred =
+F(X_k, u_k) of the next state) runs right after step k's command, while the plant computes
+frame k+1; the *feedback* of step k+1 is then only the plan's feedback law on the measured
+state, u = U_0 + K_0 (X_{k+1} - x_pred). ``prepare_pool`` (a concurrent.futures executor; ddp_node
+gives a one-thread pool) runs the preparation beside the plant; without one it runs at once.
+Both give the same commands: the preparation's inputs are fixed when it is submitted and the
+feedback waits for it, so nothing depends on timing. On an exact model (x_pred = X_{k+1}) the
+pipelined commands equal the unpipelined ones (``rti_pipeline=False``: the whole tick from
+the measured state, after it arrives, the default: it was as good on the tuning targets,
+median / worst A-D 3.75 / 5.30 mm against 3.76 / 5.52 pipelined, results/tuning/rti_pipeline).
 """
 from __future__ import annotations
 
 import time
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -21,21 +35,30 @@ from gran_ddp.targets import Target
 
 @dataclass
 class ReplanInfo:
+    """One MPC re-plan: ``seconds`` of compute (a pipelined RTI: its preparation phase, run
+    before the step's state arrived); ``latency`` [s] from the step's measured state to its
+    plan being installed (pipelined: the wait for the preparation, if still running; else
+    the whole re-plan)."""
+
     step: int
     iterations: int
     cost: float
     seconds: float
+    latency: float = 0.0
 
 
 class ClosedLoopController:
     def __init__(self, model: object, cfg: PlannerConfig, mode: str = "feedback",
                  replan_interval: int = 1, brake_time: float = 0.25,
-                 mpc_scheme: str = "rti", box_guard: bool = True) -> None:
+                 mpc_scheme: str = "rti", box_guard: bool = True,
+                 rti_pipeline: bool = False, prepare_pool: Executor | None = None) -> None:
         """``mpc_scheme``: "rti" (default; one real-time iteration of gran_ddp.rti every
         ``replan_interval`` steps, 1 = every step) or "replan" (a warm-started plan of
         ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps). ``box_guard``:
         project every planned command onto the accelerations that keep the task's hard box
-        constraints satisfiable (gran_ddp.box_guard; counts in ``guard_counts``)."""
+        constraints satisfiable (gran_ddp.box_guard; counts in ``guard_counts``).
+        ``rti_pipeline``: prepare each RTI tick after the previous command, from the model's
+        prediction (module docstring); ``prepare_pool`` runs that preparation concurrently."""
         from gran_ddp.granular_system import GranularSystem
         if mpc_scheme not in ("rti", "replan"):
             raise ValueError(f"mpc_scheme must be 'rti' or 'replan', got {mpc_scheme!r}")
@@ -43,7 +66,12 @@ class ClosedLoopController:
         self.cfg = cfg
         self.mpc_scheme = mpc_scheme
         self.rti = None  # gran_ddp.rti.RealTimeIteration while a plan is installed (rti)
-        self.layout = GranularSystem(model).layout
+        self.rti_pipeline = bool(rti_pipeline)
+        self.prepare_pool = prepare_pool
+        # the prepared tick: (step, Future or result, compute seconds or None)
+        self._pending: tuple[int, Future | ILQRResult | None, float | None] | None = None
+        self.system = GranularSystem(model)  # the model's one-step prediction (pipeline)
+        self.layout = self.system.layout
         self.dt = float(model.dt)
         self.use_guard = box_guard
         self.guard = self._make_guard()
@@ -85,6 +113,7 @@ class ClosedLoopController:
 
     def install(self, result: ILQRResult, start_step: int, target: Target) -> None:
         """Install a plan whose X_bar[0] stacks frames start_step-C..start_step."""
+        self._drain()
         self.executor.set_plan(StoredPlan.from_result(result, start_step))
         self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
         self.rti = None
@@ -109,6 +138,7 @@ class ClosedLoopController:
         self.last_replan = None
 
     def disengage(self) -> None:
+        self._drain()
         self.executor.clear_plan()
 
     def reset_states(self) -> None:
@@ -145,10 +175,77 @@ class ClosedLoopController:
         else:
             if (self.mode is ExecutionMode.MPC and step > self.start_step
                     and self.executor.due_for_replan(step)):
-                self._replan(step, X)
+                if not self._take_prepared(step):
+                    self._replan(step, X)
             cmd = self._guarded(self.executor.command(step, X))
+            if cmd.source == "plan":
+                self._prepare_next(step, X, cmd.u)
         self.commanded.add(step)
         return cmd
+
+    # ------------------------------------------------------------ pipelined RTI
+    @property
+    def pipelined(self) -> bool:
+        """True when MPC ticks are prepared one step ahead (module docstring)."""
+        return (self.rti_pipeline and self.rti is not None
+                and self.mode is ExecutionMode.MPC)
+
+    def _prepare_next(self, step: int, X: np.ndarray, u: np.ndarray) -> None:
+        """Start the preparation of the tick of step+1 from F(X, u) (pipelined RTI)."""
+        nxt = step + 1
+        plan = self.executor.plan
+        if (not self.pipelined or plan is None or self.target is None
+                or self.end_step - nxt + 1 < 2
+                or nxt - plan.start_step < self.executor.replan_interval):
+            return
+        self._drain()
+        rti, system = self.rti, self.system
+        X, u = np.array(X, dtype=np.float64), np.array(u, dtype=np.float64).reshape(1)
+
+        block = self.layout.block
+
+        def prepare() -> tuple[ILQRResult | None, float]:
+            t0 = time.perf_counter()
+            # the measured frames k-C+1..k and the model's newest frame k+1 (the model's
+            # own output would round the measured history to its dtype)
+            x_pred = np.concatenate([X[block:], system.f(X, u)[-block:]])
+            return rti.tick(nxt, x_pred, u), time.perf_counter() - t0
+
+        if self.prepare_pool is None:
+            result, seconds = prepare()
+            self._pending = (nxt, result, seconds)
+        else:
+            self._pending = (nxt, self.prepare_pool.submit(prepare), None)
+
+    def _drain(self) -> tuple[int, ILQRResult | None, float] | None:
+        """Wait for the pending preparation (if any) and take it: (step, result, seconds)."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return None
+        step, job, seconds = pending
+        if isinstance(job, Future):
+            job, seconds = job.result()  # re-raises the preparation's error here
+        return step, job, float(seconds)
+
+    def _take_prepared(self, step: int) -> bool:
+        """Install the plan prepared for ``step``; False when none was (then re-plan)."""
+        t0 = time.perf_counter()
+        got = self._drain()
+        if got is None or got[0] != step or not self.pipelined:
+            return False
+        _, result, seconds = got
+        if result is None:
+            return True
+        self._install_replan(result, step, seconds, time.perf_counter() - t0)
+        return True
+
+    def _install_replan(self, result: ILQRResult, step: int, seconds: float,
+                        latency: float) -> None:
+        end = self.end_step
+        self.executor.set_plan(StoredPlan.from_result(result, step))
+        self.end_step = end
+        self.replans.append(ReplanInfo(step, result.iterations, result.cost, seconds, latency))
+        self.last_replan = (result, step)
 
     def _guarded(self, cmd: Command) -> Command:
         """cmd projected by the box guard (from the exact box position and velocity of the
@@ -188,17 +285,14 @@ class ClosedLoopController:
         if remaining < 2 or self.target is None:
             return
         if self.rti is not None:  # real-time iteration: one Gauss-Newton step
+            self._drain()
             t0 = time.perf_counter()
             u_prev = self.executor.last_u if self.executor.last_u is not None else np.zeros(1)
             result = self.rti.tick(step, X, u_prev)
             if result is None:
                 return
-            end = self.end_step
-            self.executor.set_plan(StoredPlan.from_result(result, step))
-            self.end_step = end
-            self.replans.append(ReplanInfo(step, result.iterations, result.cost,
-                                           time.perf_counter() - t0))
-            self.last_replan = (result, step)
+            seconds = time.perf_counter() - t0
+            self._install_replan(result, step, seconds, seconds)
             return
         U0 = self.executor.warm_start(step, remaining)
         t0 = time.perf_counter()
@@ -210,6 +304,6 @@ class ClosedLoopController:
         self.executor.set_plan(StoredPlan.from_result(result, step))
         self.last_result = (result, step)
         self.end_step = end
-        self.replans.append(ReplanInfo(step, result.iterations, result.cost,
-                                       time.perf_counter() - t0))
+        seconds = time.perf_counter() - t0
+        self.replans.append(ReplanInfo(step, result.iterations, result.cost, seconds, seconds))
         self.last_replan = (result, step)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 from gran_common.node_params import (
@@ -63,6 +64,11 @@ SPECS = [
     ParamSpec("box_guard", True, "project every planned command onto the accelerations that "
               "keep the final box speed and the workspace bounds satisfiable on the exact box "
               "kinematics (gran_ddp.box_guard)"),
+    ParamSpec("rti_pipeline", False, "MPC: prepare each real-time iteration right after the "
+              "previous command, from the model's prediction of the next state, on a worker "
+              "thread beside the plant; the next state's command is then the prepared plan's "
+              "feedback law (same commands whatever the timing; gran_ddp.controller; off: "
+              "each tick from the measured state, as good on the tuning targets)"),
     ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),
 ]
 
@@ -108,6 +114,9 @@ def main(args: list[str] | None = None) -> int:
             if not self.p["model_dir"]:
                 raise ValueError("parameter model_dir is required")
             self.models = {}
+            # the pipelined RTI's preparation (one at a time, beside the plant)
+            self.prepare_pool = ThreadPoolExecutor(max_workers=1,
+                                                   thread_name_prefix="rti_prepare")
             self.model = self.get_model(self.p["model_dir"])
             self.cfg = with_overrides(
                 PlannerConfig(horizon=self.p["horizon"], max_iterations=self.p["max_iterations"],
@@ -148,7 +157,9 @@ def main(args: list[str] | None = None) -> int:
             return ClosedLoopController(model, self.cfg, mode=mode,
                                         replan_interval=self.p["replan_interval"],
                                         brake_time=self.p["brake_time"],
-                                        box_guard=self.p["box_guard"])
+                                        box_guard=self.p["box_guard"],
+                                        rti_pipeline=self.p["rti_pipeline"],
+                                        prepare_pool=self.prepare_pool)
 
         # -- planning ------------------------------------------------------------------
         def on_goal(self, goal) -> GoalResponse:
@@ -314,6 +325,7 @@ def main(args: list[str] | None = None) -> int:
 
         def destroy_node(self) -> None:
             self.stopping.set()  # a running plan stops at its next iteration
+            self.prepare_pool.shutdown(wait=False, cancel_futures=True)
             super().destroy_node()
 
     return spin_node(DDPNode, "ddp_node", (ModelLoadError, TargetError, ValueError), args,

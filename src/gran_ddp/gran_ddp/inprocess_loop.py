@@ -59,13 +59,14 @@ class LoopResult:
 
 
 def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
-                    mode: str = "mpc", threads: int = 1, steps: int | None = None
-                    ) -> LoopResult:
+                    mode: str = "mpc", threads: int = 1, steps: int | None = None,
+                    controller: dict[str, Any] | None = None) -> LoopResult:
     """One closed loop of ``mode`` ("open_loop", "feedback" or "mpc") toward ``target`` (a
     Target or a target file with its simulator config and seed in ``meta``), planned with
     ``cfg`` on ``model`` (horizon: the target's controlled steps, so that the final frame is
     the target's; ``steps``: fewer controlled steps, as ``closed_loop --steps``);
-    ``threads``: Taichi CPU threads. Raises TargetError when the target
+    ``threads``: Taichi CPU threads; ``controller``: options of ClosedLoopController (e.g.
+    ``rti_pipeline``). Raises TargetError when the target
     records no simulator config or the simulator does not reproduce its initial frames."""
     from gran_ddp.controller import ClosedLoopController
     from gran_model.stacked_state import box_coordinate
@@ -83,7 +84,7 @@ def run_closed_loop(model: Any, target: Target | str | Path, cfg: PlannerConfig,
     elif target.reference_accels is not None and len(target.reference_accels) != cfg.horizon:
         cfg = replace(cfg, horizon=int(len(target.reference_accels)))  # ends at its frame
     result, _, _ = plan(model, target, cfg)
-    ctrl = ClosedLoopController(model, cfg, mode=mode)
+    ctrl = ClosedLoopController(model, cfg, mode=mode, **(controller or {}))
     ctrl.install(result, C, target)
 
     def observe(step: int) -> None:

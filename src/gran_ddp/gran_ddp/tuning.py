@@ -30,8 +30,10 @@ __all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
-    "mpc_control_weight", "feedback_gain")
+    "mpc_control_weight", "feedback_gain", "rti_pipeline")
 PLANNER_NAMES = ("mpc_control_weight", "feedback_gain")  # PlannerConfig fields, not weights
+# ClosedLoopController options (0 / 1 for a flag)
+CONTROLLER_NAMES = ("rti_pipeline",)
 
 
 def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
@@ -51,6 +53,8 @@ def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
             raise ValueError(f"grid item {item!r}: values must be numbers") from None
         if not vals or not all(np.isfinite(v) and v >= 0 for v in vals):
             raise ValueError(f"grid item {item!r}: values must be finite and >= 0")
+        if name in CONTROLLER_NAMES and not all(v in (0.0, 1.0) for v in vals):
+            raise ValueError(f"grid item {item!r}: {name} is a flag, its values must be 0 or 1")
         axes[name] = vals
     names = list(axes)
     return [dict(zip(names, combo, strict=True)) for combo in
@@ -66,7 +70,19 @@ def setting_config(setting: dict[str, float]) -> Any:
     if "control" in setting:
         cfg = replace(cfg, mpc_control_weight=None)
     cfg = replace(cfg, **{k: setting[k] for k in PLANNER_NAMES if k in setting})
-    return with_overrides(cfg, **{k: v for k, v in setting.items() if k not in PLANNER_NAMES})
+    return with_overrides(cfg, **{k: v for k, v in setting.items()
+                                  if k not in PLANNER_NAMES + CONTROLLER_NAMES})
+
+
+def controller_options(setting: dict[str, float]) -> dict[str, Any]:
+    """The ClosedLoopController options of a sweep setting (``rti_pipeline``: 0 or 1)."""
+    out: dict[str, Any] = {}
+    if "rti_pipeline" in setting:
+        v = setting["rti_pipeline"]
+        if v not in (0.0, 1.0):
+            raise ValueError(f"rti_pipeline = {v} must be 0 or 1")
+        out["rti_pipeline"] = bool(v)
+    return out
 
 
 _MODEL: Any = None
@@ -87,7 +103,8 @@ def _run_one(task: tuple[dict[str, float], str, str, int]) -> dict[str, Any]:
     setting, target_file, mode, threads = task
     cfg = setting_config(setting)
     try:
-        res = run_closed_loop(_MODEL, target_file, cfg, mode, threads=threads)
+        res = run_closed_loop(_MODEL, target_file, cfg, mode, threads=threads,
+                              controller=controller_options(setting))
     except Exception as err:  # noqa: BLE001 - a failed run is a result of the sweep
         return {"setting": setting, "target": Path(target_file).stem, "mode": mode,
                 "error": f"{type(err).__name__}: {err}"}

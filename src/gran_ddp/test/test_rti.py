@@ -92,3 +92,93 @@ def test_controller_mpc_runs_one_rti_tick_every_step(setup):
     assert all(r.iterations == 1 for r in ctrl.replans)
     with pytest.raises(ValueError, match="mpc_scheme"):
         ClosedLoopController(model, cfg, mode="mpc", mpc_scheme="sqp")
+
+
+def _run_mpc(setup, plant, **kw) -> tuple[np.ndarray, ClosedLoopController]:
+    """Closed loop of the MPC controller on ``plant(x, u) -> x_next``: the commands [N]."""
+    model, target, cfg, res, system = setup
+    ctrl = ClosedLoopController(model, cfg, mode="mpc", **kw)
+    ctrl.install(res, start_step=5, target=target)
+    x = res.X[0]
+    L = system.layout
+    z, box = L.unstack(x)
+    for j in range(L.num_frames):
+        ctrl.add_state(5 - L.history + j, z[j], box[j])
+    us = []
+    for s in range(5, 5 + res.horizon):
+        cmd = ctrl.command(s)
+        us.append(float(cmd.u[0]))
+        x = plant(x, cmd.u)
+        z, box = L.unstack(x)
+        ctrl.add_state(s + 1, z[-1], box[-1])
+    return np.array(us), ctrl
+
+
+def _mismatched_plant(system):
+    """The model with a state- and command-dependent error (a plant the model is not)."""
+    L = system.layout
+
+    def plant(x, u):
+        x1 = system.f(x, u)
+        i = np.arange(2 * L.num_modes) + (L.num_frames - 1) * L.block
+        x1[i] += 2e-4 * np.sin(7.0 * x[i] + 3.0 * float(u[0]))
+        return x1
+    return plant
+
+
+def test_pipelined_rti_equals_the_unpipelined_one_on_an_exact_model(setup):
+    system = setup[4]
+    u_pipe, c_pipe = _run_mpc(setup, system.f, rti_pipeline=True)
+    u_sync, c_sync = _run_mpc(setup, system.f, rti_pipeline=False)
+    # x_pred = F(X_k, u_k) is the measured next state, so the prepared tick is the tick
+    np.testing.assert_array_equal(u_pipe, u_sync)
+    assert [r.step for r in c_pipe.replans] == [r.step for r in c_sync.replans]
+    assert len(c_pipe.replans) == setup[3].horizon - 2
+
+
+def test_pipelined_commands_do_not_depend_on_where_the_preparation_runs(setup):
+    from concurrent.futures import Future, ThreadPoolExecutor
+    system = setup[4]
+    plant = _mismatched_plant(system)
+    u_now, c_now = _run_mpc(setup, plant, rti_pipeline=True)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        u_thr, c_thr = _run_mpc(setup, plant, rti_pipeline=True, prepare_pool=pool)
+        assert [r.step for r in c_now.replans] == [r.step for r in c_thr.replans]
+        # the command of a step returns with the next step's preparation under way
+        c_thr.install(setup[3], start_step=5, target=setup[1])
+        L = system.layout
+        z, box = L.unstack(setup[3].X[0])
+        for j in range(L.num_frames):
+            c_thr.add_state(5 - L.history + j, z[j], box[j])
+        c_thr.command(5)
+        assert isinstance(c_thr._pending[1], Future) and c_thr._pending[0] == 6
+        c_thr.disengage()  # waits for it
+        assert c_thr._pending is None
+    np.testing.assert_array_equal(u_now, u_thr)
+    # with model error the feedback phase acts on x_meas - x_pred, so the commands differ
+    # from the unpipelined scheme (which starts each tick at the measurement)
+    u_sync, _ = _run_mpc(setup, plant, rti_pipeline=False)
+    assert not np.array_equal(u_now, u_sync)
+    assert np.max(np.abs(u_now - u_sync)) < 0.5 * setup[2].u_max
+
+
+def test_a_stale_preparation_falls_back_to_a_tick_from_the_measurement(setup):
+    model, target, cfg, res, system = setup
+    ctrl = ClosedLoopController(model, cfg, mode="mpc", rti_pipeline=True)
+    ctrl.install(res, start_step=5, target=target)
+    x = res.X[0]
+    L = system.layout
+    z, box = L.unstack(x)
+    for j in range(L.num_frames):
+        ctrl.add_state(5 - L.history + j, z[j], box[j])
+    for s in range(5, 12):
+        cmd = ctrl.safe(s, "test: a late state") if s == 8 else ctrl.command(s)
+        x = system.f(x, cmd.u)
+        z, box = L.unstack(x)
+        ctrl.add_state(s + 1, z[-1], box[-1])
+    steps = [r.step for r in ctrl.replans]
+    # step 8 got the safe command, which starts no preparation: step 9 is a tick from the
+    # measured state (step 8's prepared tick was never used), then the pipeline resumes
+    assert steps == [6, 7, 9, 10, 11]
+    assert ctrl.replans[2].latency == ctrl.replans[2].seconds  # computed after the state came
+    assert all(np.isfinite(r.cost) for r in ctrl.replans)

@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject-fault", action="append", default=[], metavar="PROC:SIG:STEP",
                    help="fault injection: send signal SIG (KILL, INT, TERM) to process PROC "
                    f"({', '.join(PROCS)}) when frame STEP is reached; repeatable")
+    p.add_argument("--ddp-param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="extra ddp_node parameter, e.g. rti_pipeline:=true; repeatable")
     p.add_argument("--goal-attempts", type=int, default=3,
                    help="send the plan goal up to this many times when its response is lost")
     return p
@@ -208,6 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     from gran_model.model_io import ModelLoadError, read_metadata
     try:
         args.faults = [parse_fault(f) for f in args.inject_fault]
+        for item in args.ddp_param:
+            name, sep, value = item.partition(":=")
+            if not sep or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name) or not value:
+                raise ValueError(f"--ddp-param {item!r} must be NAME:=VALUE with NAME a "
+                                 "ddp_node parameter (ros2 run gran_ddp ddp_node --help)")
         if args.kill_planner_at >= 0:
             args.faults.append(("ddp", signal.SIGKILL, args.kill_planner_at))
         meta = read_metadata(args.model)
@@ -260,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"model_dir:={args.model}")
         ros2run("ddp", "gran_ddp", "ddp_node", "--ros-args", "-p", f"model_dir:={args.model}",
                 "-p", f"mode:={args.mode}", "-p", f"horizon:={args.steps}",
-                "-p", f"max_iterations:={args.max_iterations}")
+                "-p", f"max_iterations:={args.max_iterations}",
+                *[a for item in args.ddp_param for a in ("-p", item)])
         rc = _drive(args, procs, summary, t_start)
     except KeyboardInterrupt as why:
         summary["failure"] = f"interrupted ({why or 'SIGINT'})"
