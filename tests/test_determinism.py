@@ -1,13 +1,14 @@
 """The lock-step closed loop does not depend on timing: the same target, model and mode give
 bitwise-identical commands and terminal cloud whether or not the machine is busy.
 
-One MPC run (a real-time iteration every step; also pipelined, each tick prepared on
-ddp_node's worker thread while the simulator steps) alone and one beside two CPU-bound
-co-processes (on the 2-core machines of this project: a load of 2 on top of the run); the
-bags' /gran/box_command accelerations and the simulator's last cloud must be equal bit for
-bit. (The simulator waits for each step's command in lock-step; the MPC tick runs inside the
-planner's state callback; only a planner slower than the simulator's command timeout could
-change a command, which is reported as a safe hold.)
+One MPC run (a real-time iteration every step; pipelined as by default, each tick prepared
+on ddp_node's worker thread while the simulator steps, and unpipelined, each tick inside the
+planner's state callback) alone and one beside two CPU-bound co-processes (on the 2-core
+machines of this project: a load of 2 on top of the run); the bags' /gran/box_command
+accelerations and the simulator's last cloud must be equal bit for bit. (The simulator
+waits for each step's command in lock-step and the feedback waits for the preparation; only
+a planner slower than the simulator's command timeout could change a command, which is
+reported as a safe hold.)
 """
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ def _run(out: Path, extra: list[str]) -> tuple[np.ndarray, np.ndarray, dict]:
 
 @pytest.mark.parametrize("pipeline", [False, True], ids=["rti", "rti_pipelined"])
 def test_same_commands_alone_and_beside_busy_processes(tmp_path, pipeline):
-    extra = ["--ddp-param", "rti_pipeline:=true"] if pipeline else []
+    extra = ["--ddp-param", f"rti_pipeline:={'true' if pipeline else 'false'}"]
     quiet = _run(tmp_path / "quiet", extra)
     busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)]
     try:

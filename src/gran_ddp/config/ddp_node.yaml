@@ -16,5 +16,5 @@ ddp_node:
     brake_time: 0.25       # [s] safe command a = -v / brake_time
     publish_replans_every: 1  # MPC: every re-plan on /gran/plan (0: only the first plan)
     box_guard: true        # keep |v_N| and the workspace satisfiable (exact box kinematics)
-    rti_pipeline: false    # MPC: true prepares each tick after the previous command, beside the plant
+    rti_pipeline: true     # MPC: prepare each tick after the previous command, beside the plant
     target: ""             # plan at start-up toward this target ('' : wait for a goal)

@@ -5,18 +5,20 @@ the plan's range returns the command of gran_ddp.execution.PlanExecutor (open_lo
 feedback, or mpc with a warm-started re-plan every `replan_interval` steps from the measured
 state). A step whose C+1 frames are incomplete gets the safe command with the reason.
 
-MPC with the real-time iteration (``mpc_scheme="rti"``) can be pipelined (``rti_pipeline``),
-as in Diehl, Bock and Schloeder 2005: the *preparation* of step k+1 (shift, backward pass,
-rollouts and re-linearisation of gran_ddp.rti, from the model's prediction x_pred =
-F(X_k, u_k) of the next state) runs right after step k's command, while the plant computes
-frame k+1; the *feedback* of step k+1 is then only the plan's feedback law on the measured
-state, u = U_0 + K_0 (X_{k+1} - x_pred). ``prepare_pool`` (a concurrent.futures executor; ddp_node
-gives a one-thread pool) runs the preparation beside the plant; without one it runs at once.
-Both give the same commands: the preparation's inputs are fixed when it is submitted and the
-feedback waits for it, so nothing depends on timing. On an exact model (x_pred = X_{k+1}) the
-pipelined commands equal the unpipelined ones (``rti_pipeline=False``: the whole tick from
-the measured state, after it arrives, the default: it was as good on the tuning targets,
-median / worst A-D 3.75 / 5.30 mm against 3.76 / 5.52 pipelined, results/tuning/rti_pipeline).
+MPC with the real-time iteration (``mpc_scheme="rti"``) is pipelined (``rti_pipeline``,
+default), as in Diehl, Bock and Schloeder 2005: the *preparation* of step k+1 (shift,
+backward pass, rollouts and re-linearisation of gran_ddp.rti, from the model's prediction
+x_pred = F(X_k, u_k) of the next frame stacked on the measured ones) runs right after step
+k's command, while the plant computes frame k+1; the *feedback* of step k+1 is then only the
+plan's feedback law on the measured state, u = U_0 + K_0 (X_{k+1} - x_pred).
+``prepare_pool`` (a concurrent.futures executor; ddp_node gives a one-thread pool) runs the
+preparation beside the plant; without one it runs at once. Both give the same commands: the
+preparation's inputs are fixed when it is submitted and the feedback waits for it, so
+nothing depends on timing. On an exact model (x_pred = X_{k+1}) the pipelined commands equal
+the unpipelined ones (``rti_pipeline=False``: the whole tick from the measured state, after
+it arrives). On the tuning targets both were alike (median / worst A-D 3.76 / 5.52 mm
+pipelined, 3.75 / 5.30 unpipelined, results/tuning/rti_pipeline); in the node graph the
+pipelined state -> plan latency was 45 ms against 133 ms (README, Benchmarks).
 """
 from __future__ import annotations
 
@@ -51,7 +53,7 @@ class ClosedLoopController:
     def __init__(self, model: object, cfg: PlannerConfig, mode: str = "feedback",
                  replan_interval: int = 1, brake_time: float = 0.25,
                  mpc_scheme: str = "rti", box_guard: bool = True,
-                 rti_pipeline: bool = False, prepare_pool: Executor | None = None) -> None:
+                 rti_pipeline: bool = True, prepare_pool: Executor | None = None) -> None:
         """``mpc_scheme``: "rti" (default; one real-time iteration of gran_ddp.rti every
         ``replan_interval`` steps, 1 = every step) or "replan" (a warm-started plan of
         ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps). ``box_guard``:

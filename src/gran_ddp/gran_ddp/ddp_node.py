@@ -64,11 +64,11 @@ SPECS = [
     ParamSpec("box_guard", True, "project every planned command onto the accelerations that "
               "keep the final box speed and the workspace bounds satisfiable on the exact box "
               "kinematics (gran_ddp.box_guard)"),
-    ParamSpec("rti_pipeline", False, "MPC: prepare each real-time iteration right after the "
+    ParamSpec("rti_pipeline", True, "MPC: prepare each real-time iteration right after the "
               "previous command, from the model's prediction of the next state, on a worker "
               "thread beside the plant; the next state's command is then the prepared plan's "
-              "feedback law (same commands whatever the timing; gran_ddp.controller; off: "
-              "each tick from the measured state, as good on the tuning targets)"),
+              "feedback law (same commands whatever the timing; gran_ddp.controller; false: "
+              "each tick from the measured state, after it arrives)"),
     ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),
 ]
 
@@ -276,8 +276,14 @@ def main(args: list[str] | None = None) -> int:
                 self.last_state_time = time.monotonic()
                 self.publish_replan(step)
                 if step == self.ctrl.end_step:
+                    rp = self.ctrl.replans
+                    mpc = (f"; {len(rp)} MPC re-plans: compute mean "
+                           f"{1e3 * sum(r.seconds for r in rp) / len(rp):.1f} ms, state -> "
+                           f"plan latency mean {1e3 * sum(r.latency for r in rp) / len(rp):.1f}"
+                           f" / max {1e3 * max(r.latency for r in rp):.1f} ms"
+                           f"{' (pipelined)' if self.ctrl.rti_pipeline else ''}") if rp else ""
                     self.get_logger().info(f"plan executed up to step {step}; box guard "
-                                           f"acted {dict(self.ctrl.guard_counts)}")
+                                           f"acted {dict(self.ctrl.guard_counts)}{mpc}")
 
         def publish_replan(self, step: int) -> None:
             """Publish the MPC re-plan made for `step` (after its command) on /gran/plan, so

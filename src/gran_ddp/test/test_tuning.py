@@ -69,18 +69,19 @@ def test_mpc_replans_every_step_and_meets_the_hard_constraints(setup, monkeypatc
     from gran_model.model_io import load_model
 
     ticks = []
-    real = controller.ClosedLoopController._replan
+    real = controller.ClosedLoopController._install_replan
 
-    def counting(self, step, X):
+    def counting(self, result, step, *args):
         ticks.append(step)
-        return real(self, step, X)
+        return real(self, result, step, *args)
 
-    monkeypatch.setattr(controller.ClosedLoopController, "_replan", counting)
+    monkeypatch.setattr(controller.ClosedLoopController, "_install_replan", counting)
     model = load_model(setup / "model")
     res = run_closed_loop(model, setup / "suite" / "tuning" / "tune_tiny.npz",
                           PlannerConfig(max_iterations=3), "mpc")
     C = model.history
-    assert ticks == list(range(C + 1, C + STEPS)), ticks
+    # a re-plan installed at every step with two or more steps left (the pipelined default)
+    assert ticks == list(range(C + 1, C + STEPS - 1)), ticks
     assert res.safe_commands == 0
     assert res.final_box_speed <= 0.02 + 1e-9, res.final_box_speed
     assert 0.2 - 1e-9 <= res.box_x_min and res.box_x_max <= 0.8 + 1e-9
