@@ -40,12 +40,14 @@ def _row(what: str, old: float | None, new: float | None, target: str, ok: bool 
 def table(model: dict, ddp: dict) -> str:
     """The markdown table (see module docstring)."""
     gpu = model.get("gpu") or ddp.get("gpu")
+    load = max(model.get("load_average", float("nan")), ddp.get("load_average", float("nan")))
+    busy = ("so absolute times are several times those of an idle machine" if load >= 1.5
+            else "i.e. no other job: the benchmark's own process was the load")
     lines = [
         f"Written by bench/bench_table.py on {time.strftime('%d %b %Y %H:%M UTC', time.gmtime())} "
         f"from the two commands above, 2-core CPU shared with other jobs: load average "
         f"{model.get('load_average', float('nan')):.1f} (model) / "
-        f"{ddp.get('load_average', float('nan')):.1f} (planner) at the start, so absolute "
-        "times are several times those of an idle machine; "
+        f"{ddp.get('load_average', float('nan')):.1f} (planner) at the start, {busy}; "
         f"GPU: {'available' if gpu else 'none available, CPU only'}. Baseline = the "
         "reference implementation in the same run (ratios are side by side).",
         "",

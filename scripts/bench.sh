@@ -12,6 +12,7 @@ mkdir -p "$OUT"
 uptime | tee "$OUT/uptime.txt"
 python bench/bench_sim.py
 python bench/bench_model.py --model "$MODEL" --sim --json "$OUT/model.json"
+python bench/bench_compile.py --model "$MODEL" --json "$OUT/compile.json"
 python bench/bench_ddp.py --model "$MODEL" --closed-loop --json "$OUT/ddp.json"
 python bench/bench_table.py --model-json "$OUT/model.json" --ddp-json "$OUT/ddp.json" \
     --out "$OUT/table.md" --readme README.md
