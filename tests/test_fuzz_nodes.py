@@ -331,7 +331,9 @@ def _ddp_fuzz(tmp_path, seed, rounds):
             ex.shutdown()
         t0 = time.monotonic()
         rc = ddp.stop(signal.SIGTERM, timeout=30)
-        assert time.monotonic() - t0 < 20 and rc in (0, -signal.SIGTERM), rc
+        # 130: the node's "interrupted" exit (spin_node), when the shutdown races the
+        # stopped plan's last action-server call (rcl: "context is invalid"); both clean
+        assert time.monotonic() - t0 < 20 and rc in (0, 130, -signal.SIGTERM), rc
         log = ddp.log()
         assert "Traceback" not in log, log[-3000:]
         for why in ("horizon 20000 exceeds max_horizon 400", "max_iterations 1000000",
@@ -339,6 +341,91 @@ def _ddp_fuzz(tmp_path, seed, rounds):
                     "dropped subspace state", "goal cancelled"):
             assert why in log, (why, log[-4000:])
         assert _warn_lines(log) < sent + len(bad_goals) * rounds
+    finally:
+        ddp.stop()
+
+
+def test_ddp_node_pipelined_mpc_survives_bad_late_and_missing_states(tmp_path):
+    """MPC with the pipelined RTI (the default): each good state gets its MPC command while
+    malformed states, repeats and a far-future step arrive between them; a late state gets
+    the safe command and the next tick starts from the measured state (the stale preparation
+    is dropped)."""
+    from gran_model.model_io import load_model
+    model_dir = make_tiny_model_dir(tmp_path / "model")
+    model = load_model(model_dir)
+    ep = _target_file(tmp_path / "target.npz")
+    rng = np.random.default_rng(5)
+    ddp = RosRun("gran_ddp", "ddp_node", "--ros-args", "-p", f"model_dir:={model_dir}",
+                 "-p", "horizon:=12", "-p", "max_iterations:=3", "-p", "state_timeout:=0.5",
+                 "-p", "u_max:=3.0", log_dir=tmp_path)
+    try:
+        with ros_context() as ctx:
+            node = rclpy.create_node("ddp_mpc_fuzzer", context=ctx)
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(node)
+            cmds, bad_out = {}, []
+
+            def on_cmd(m):
+                if not _finite(m.accel_x, m.feedforward, m.feedback, m.nominal_state):
+                    bad_out.append(m)
+                cmds.setdefault(m.step, m)
+
+            node.create_subscription(BoxCommand, topics.BOX_COMMAND, on_cmd,
+                                     qos(topics.BOX_COMMAND, 100))
+            pub = node.create_publisher(SubspaceState, topics.SUBSPACE_STATE,
+                                        qos(topics.SUBSPACE_STATE, 100))
+            client = ActionClient(node, PlanToTarget, topics.PLAN_ACTION)
+            assert spin_until(ex, client.server_is_ready, 60.0), ddp.log()
+            h = _goal(client, ex, PlanToTarget.Goal(target=str(tmp_path / "target.npz"),
+                                                    mode=2))
+            assert h.accepted
+            res = h.get_result_async()
+            assert spin_until(ex, res.done, 120.0), ddp.log()
+            assert res.result().result.success, res.result().result.message
+            assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 10.0)
+            z = model.pca.project(ep.positions)
+
+            def state(k, coords=None, **kw):
+                j = min(k, len(z) - 1)
+                c = z[j].reshape(-1) if coords is None else coords
+                args = dict(step=k, num_modes=4, coords=c, box_x=float(ep.box_pos[j, 0]),
+                            box_y=float(ep.box_pos[j, 1]))
+                args.update(kw)
+                return SubspaceState(**args)
+
+            def junk(k):
+                c = z[k].reshape(-1).copy()
+                c[int(rng.integers(c.size))] = BAD[int(rng.integers(len(BAD)))]
+                return [state(k, c), state(k, z[k].reshape(-1)[:6], num_modes=3),
+                        state(k, box_x=math.inf), state(MAX_U32), state(k - 1)]  # a repeat
+
+            for k in range(5):
+                pub.publish(state(k))
+            for k in range(5, 16):
+                if k == 10:  # state 10 comes late: the watchdog brakes first
+                    assert spin_until(ex, lambda: 10 in cmds, 5.0), ddp.log()[-3000:]
+                    assert cmds[10].mode == BoxCommand.MODE_SAFE
+                    pub.publish(state(10))
+                    continue
+                pub.publish(state(k))
+                for m in junk(k + 1):  # while step k+1's tick is being prepared
+                    pub.publish(m)
+                assert spin_until(ex, lambda k=k: k in cmds, 20.0), (k, ddp.log()[-3000:])
+            spin_until(ex, lambda: False, 0.5)
+            assert ddp.alive(), ddp.log()[-3000:]
+            got = {k: cmds[k].mode for k in range(5, 17) if k in cmds}
+            # step 11's tick starts from the measured state (10's preparation is stale)
+            assert got == {**{k: BoxCommand.MODE_MPC for k in range(5, 10)},
+                           10: BoxCommand.MODE_SAFE,
+                           **{k: BoxCommand.MODE_MPC for k in range(11, 16)}}, got
+            assert not bad_out, bad_out[:2]
+            node.destroy_node()
+            ex.shutdown()
+        rc = ddp.stop(signal.SIGTERM, timeout=30)
+        assert rc in (0, -signal.SIGTERM), rc
+        log = ddp.log()
+        assert "Traceback" not in log, log[-3000:]
+        assert "dropped subspace state" in log and "safe command for step 10" in log, log[-3000:]
     finally:
         ddp.stop()
 

@@ -13,6 +13,7 @@ ddp_node:
     mpc_control_weight: 0.03  # [s^4/m^2] R of mpc plans and re-plans (tuning targets)
     feedback_gain: 1.0     # scale of K (X - X_bar) in feedback and mpc (0: open loop)
     state_timeout: 3.0     # [s] then the safe command is sent
+    max_step_jump: 120     # states further past the newest one are dropped (0: new episode)
     brake_time: 0.25       # [s] safe command a = -v / brake_time
     publish_replans_every: 1  # MPC: every re-plan on /gran/plan (0: only the first plan)
     box_guard: true        # keep |v_N| and the workspace satisfiable (exact box kinematics)

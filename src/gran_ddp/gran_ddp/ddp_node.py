@@ -15,7 +15,9 @@ particle count, a horizon beyond `max_horizon` or an iteration cap beyond `max_i
 are refused with the reason. Plans run in their own callback group on a multi-threaded
 executor, so state handling and the watchdog stay alive while a plan is computed; a plan is
 stopped at its next iteration on cancel or shutdown (SIGINT/SIGTERM). Subspace states of
-another model (num_modes), non-finite or absurd ones are dropped with a rate-limited reason;
+another model (num_modes), non-finite or absurd ones, and steps more than `max_step_jump`
+past the newest state are dropped with a rate-limited reason; a repeated older step does not
+reset the watchdog;
 no callback can end the process. /gran/plan is stamped with the simulation time of the
 plan's first step (the stamp every other topic carries), so bags replay at simulation pace.
 """
@@ -58,6 +60,8 @@ SPECS = [
               "feedback and mpc modes (1: the LQR gains, 0: open loop)", 0.0, 100.0),
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
+    ParamSpec("max_step_jump", 120, "states more than this many steps past the newest one "
+              "are dropped (step 0 always starts a new episode)", 1, 10**9),
     ParamSpec("brake_time", 0.25, "[s] safe command a = -v / brake_time", 0.01, 100.0),
     ParamSpec("publish_replans_every", 1, "MPC: publish every this many-th re-plan on "
               "/gran/plan (and the last ones; 0: only the first plan)", 0, 100_000),
@@ -262,9 +266,16 @@ def main(args: list[str] | None = None) -> int:
             except ValueError as why:
                 self.warn(f"dropped subspace state: {why}")
                 return
+            jump = self.p["max_step_jump"]
+            if step != 0 and self.last_step >= 0 and step > self.last_step + jump:
+                self.warn(f"dropped subspace state: step {step} is more than max_step_jump = "
+                          f"{jump} steps past the newest state {self.last_step} (0 starts a "
+                          "new episode)")
+                return
             self.ctrl.add_state(step, z, box)
-            self.last_state_time = time.monotonic()
-            self.last_step = step
+            if step == 0 or step > self.last_step:  # progress (a repeat does not feed the
+                self.last_state_time = time.monotonic()  # watchdog)
+                self.last_step = step
             if self.ctrl.wants(step):
                 cmd = self.ctrl.command(step)
                 if cmd.source == "safe":
