@@ -81,7 +81,8 @@ class ClosedLoopController:
         self.executor = PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max,
                                      u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
                                      brake_time=brake_time, replan_interval=replan_interval,
-                                     feedback_gain=cfg.feedback_gain)
+                                     feedback_gain=cfg.feedback_gain,
+                                     max_feedback=cfg.max_feedback)
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # the installed or last re-planned result and its start step (MPC warm start)
         self.last_result: tuple[ILQRResult | None, int] = (None, 0)

@@ -58,6 +58,8 @@ SPECS = [
               "(chosen on the tuning targets, results/tuning)", 0.0, 1e6),
     ParamSpec("feedback_gain", 1.0, "scale of the plan's feedback K (X - X_bar) in the "
               "feedback and mpc modes (1: the LQR gains, 0: open loop)", 0.0, 100.0),
+    ParamSpec("max_feedback", 0.0, "[m/s^2] bound on |K (X - X_bar)| in the feedback mode "
+              "(0: no bound; the mpc mode is never bounded)", 0.0, 1000.0),
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("max_step_jump", 120, "states more than this many steps past the newest one "
@@ -126,7 +128,8 @@ def main(args: list[str] | None = None) -> int:
                 PlannerConfig(horizon=self.p["horizon"], max_iterations=self.p["max_iterations"],
                               mpc_iterations=self.p["mpc_iterations"], u_max=self.p["u_max"],
                               mpc_control_weight=self.p["mpc_control_weight"],
-                              feedback_gain=self.p["feedback_gain"]),
+                              feedback_gain=self.p["feedback_gain"],
+                              max_feedback=self.p["max_feedback"] or None),
                 control=self.p["control_weight"])
             self.ctrl = self.make_controller(self.model, self.p["mode"])
             self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,

@@ -52,6 +52,10 @@ class PlannerConfig:
     # LQR gains; 0: open loop). The gains are exact for the model, so against the plant a
     # smaller scale trades disturbance rejection for less amplified model error.
     feedback_gain: float = 1.0
+    # [m/s^2] bound on |feedback term| (after feedback_gain) in the feedback mode; None: no
+    # bound. The mpc mode never bounds it (config_for_mode): its plan is re-made from the
+    # measured state every step, so its feedback term is only a one-step correction.
+    max_feedback: float | None = None
     # Hard constraints (gran_ddp.al_ilqr). max_iterations / mpc_iterations then cap the inner
     # line searches over all outer iterations.
     terminal_speed: float | None = 0.02   # [m/s] |v_N| bound; None: no terminal constraint
@@ -83,6 +87,10 @@ class PlannerConfig:
                              "and >= 0 s^4/m^2, or None")
         if not (np.isfinite(self.feedback_gain) and self.feedback_gain >= 0):
             raise ValueError(f"feedback_gain = {self.feedback_gain} must be finite and >= 0")
+        if self.max_feedback is not None and not (np.isfinite(self.max_feedback)
+                                                  and self.max_feedback > 0):
+            raise ValueError(f"max_feedback = {self.max_feedback} must be finite and > 0 "
+                             "m/s^2, or None (no bound)")
         if self.al_inner_iterations < 1:
             raise ValueError(f"al_inner_iterations = {self.al_inner_iterations} must be >= 1")
 
@@ -212,9 +220,12 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
 
 def config_for_mode(cfg: PlannerConfig, mode: str) -> PlannerConfig:
     """The configuration the plans of execution ``mode`` use: in "mpc" the control weight
-    is ``cfg.mpc_control_weight`` (unless None); open_loop and feedback use ``cfg``."""
-    if str(mode) == "mpc" and cfg.mpc_control_weight is not None:
-        return with_overrides(cfg, control=cfg.mpc_control_weight)
+    is ``cfg.mpc_control_weight`` (unless None) and the feedback term is not bounded
+    (``max_feedback`` None); open_loop and feedback use ``cfg``."""
+    if str(mode) == "mpc":
+        cfg = replace(cfg, max_feedback=None)
+        if cfg.mpc_control_weight is not None:
+            return with_overrides(cfg, control=cfg.mpc_control_weight)
     return cfg
 
 

@@ -30,8 +30,9 @@ __all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
-    "mpc_control_weight", "feedback_gain", "rti_pipeline")
-PLANNER_NAMES = ("mpc_control_weight", "feedback_gain")  # PlannerConfig fields, not weights
+    "mpc_control_weight", "feedback_gain", "max_feedback", "rti_pipeline")
+# PlannerConfig fields, not weights (max_feedback 0: no bound)
+PLANNER_NAMES = ("mpc_control_weight", "feedback_gain", "max_feedback")
 # ClosedLoopController options (0 / 1 for a flag)
 CONTROLLER_NAMES = ("rti_pipeline",)
 
@@ -69,7 +70,10 @@ def setting_config(setting: dict[str, float]) -> Any:
     cfg = PlannerConfig()
     if "control" in setting:
         cfg = replace(cfg, mpc_control_weight=None)
-    cfg = replace(cfg, **{k: setting[k] for k in PLANNER_NAMES if k in setting})
+    planner = {k: setting[k] for k in PLANNER_NAMES if k in setting}
+    if "max_feedback" in planner:
+        planner["max_feedback"] = planner["max_feedback"] or None  # 0: no bound
+    cfg = replace(cfg, **planner)
     return with_overrides(cfg, **{k: v for k, v in setting.items()
                                   if k not in PLANNER_NAMES + CONTROLLER_NAMES})
 

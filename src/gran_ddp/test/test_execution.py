@@ -164,3 +164,20 @@ def test_bad_executor_arguments():
         PlanExecutor(u_lower=1.0, u_upper=0.0)
     with pytest.raises(ValueError, match="start_step"):
         PlanExecutor().set_plan(_plan()[2])
+
+
+def test_max_feedback_reaches_the_feedback_mode_only():
+    """PlannerConfig.max_feedback bounds the feedback mode's term (ClosedLoopController's
+    executor); config_for_mode lifts it in mpc; bad values are refused; tune's 0 = none."""
+    from gran_ddp.planner import PlannerConfig, config_for_mode
+    from gran_ddp.tuning import parse_grid, setting_config
+
+    cfg = PlannerConfig(max_feedback=2.5)
+    assert config_for_mode(cfg, "feedback").max_feedback == 2.5
+    assert config_for_mode(cfg, "open_loop").max_feedback == 2.5
+    assert config_for_mode(cfg, "mpc").max_feedback is None
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="max_feedback"):
+            PlannerConfig(max_feedback=bad)
+    grid = parse_grid(["max_feedback=0,3"])
+    assert [setting_config(s).max_feedback for s in grid] == [None, 3.0]

@@ -182,3 +182,11 @@ def test_a_stale_preparation_falls_back_to_a_tick_from_the_measurement(setup):
     assert steps == [6, 7, 9, 10, 11]
     assert ctrl.replans[2].latency == ctrl.replans[2].seconds  # computed after the state came
     assert all(np.isfinite(r.cost) for r in ctrl.replans)
+
+
+def test_controller_passes_max_feedback_to_its_executor(setup):
+    from dataclasses import replace
+    model, _, cfg, _, _ = setup
+    assert ClosedLoopController(model, replace(cfg, max_feedback=1.5),
+                                mode="feedback").executor.max_feedback == 1.5
+    assert ClosedLoopController(model, cfg, mode="feedback").executor.max_feedback is None
