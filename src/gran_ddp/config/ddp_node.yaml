@@ -12,7 +12,7 @@ ddp_node:
     control_weight: 0.1    # [s^4/m^2] R of open_loop and feedback plans
     mpc_control_weight: 0.03  # [s^4/m^2] R of mpc plans and re-plans (tuning targets)
     feedback_gain: 1.0     # scale of K (X - X_bar) in feedback and mpc (0: open loop)
-    max_feedback: 0.0      # [m/s^2] bound on |K (X - X_bar)| in feedback mode (0: none)
+    max_feedback: 2.0      # [m/s^2] bound on |K (X - X_bar)| in feedback mode (0: none)
     state_timeout: 3.0     # [s] then the safe command is sent
     max_step_jump: 120     # states further past the newest one are dropped (0: new episode)
     brake_time: 0.25       # [s] safe command a = -v / brake_time

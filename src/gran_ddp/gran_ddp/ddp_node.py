@@ -58,8 +58,9 @@ SPECS = [
               "(chosen on the tuning targets, results/tuning)", 0.0, 1e6),
     ParamSpec("feedback_gain", 1.0, "scale of the plan's feedback K (X - X_bar) in the "
               "feedback and mpc modes (1: the LQR gains, 0: open loop)", 0.0, 100.0),
-    ParamSpec("max_feedback", 0.0, "[m/s^2] bound on |K (X - X_bar)| in the feedback mode "
-              "(0: no bound; the mpc mode is never bounded)", 0.0, 1000.0),
+    ParamSpec("max_feedback", 2.0, "[m/s^2] bound on |K (X - X_bar)| in the feedback mode "
+              "(0: no bound; the mpc mode is never bounded; chosen on the tuning targets, "
+              "results/tuning/max_feedback)", 0.0, 1000.0),
     ParamSpec("state_timeout", 3.0, "[s] wait for the next state before the safe command",
               0.01, 3600.0),
     ParamSpec("max_step_jump", 120, "states more than this many steps past the newest one "

@@ -54,8 +54,11 @@ class PlannerConfig:
     feedback_gain: float = 1.0
     # [m/s^2] bound on |feedback term| (after feedback_gain) in the feedback mode; None: no
     # bound. The mpc mode never bounds it (config_for_mode): its plan is re-made from the
-    # measured state every step, so its feedback term is only a one-step correction.
-    max_feedback: float | None = None
+    # measured state every step, so its feedback term is only a one-step correction. Chosen
+    # on the tuning targets (`tune --grid max_feedback=0,4,2 --modes open_loop feedback`,
+    # results/tuning/max_feedback): feedback median / worst A-D 4.90 / 6.94 mm at 2, 4.95 /
+    # 6.95 at 4, 5.29 / 6.95 unbounded, no worse than open loop on 5, 5 and 4 of 5 targets.
+    max_feedback: float | None = 2.0
     # Hard constraints (gran_ddp.al_ilqr). max_iterations / mpc_iterations then cap the inner
     # line searches over all outer iterations.
     terminal_speed: float | None = 0.02   # [m/s] |v_N| bound; None: no terminal constraint

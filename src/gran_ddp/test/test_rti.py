@@ -189,4 +189,5 @@ def test_controller_passes_max_feedback_to_its_executor(setup):
     model, _, cfg, _, _ = setup
     assert ClosedLoopController(model, replace(cfg, max_feedback=1.5),
                                 mode="feedback").executor.max_feedback == 1.5
-    assert ClosedLoopController(model, cfg, mode="feedback").executor.max_feedback is None
+    assert ClosedLoopController(model, replace(cfg, max_feedback=None),
+                                mode="feedback").executor.max_feedback is None
