@@ -72,15 +72,23 @@ def test_tick_shifts_starts_at_the_measurement_and_never_loses_to_the_shifted_pl
         rti.tick(3, x)
 
 
-def test_controller_mpc_runs_one_rti_tick_every_step(setup):
+def _engaged_mpc(setup, **kw) -> tuple[ClosedLoopController, np.ndarray]:
+    """An MPC controller with the setup's plan installed at step 5 and its initial frames
+    added; returns it and the plan's initial stacked state."""
     model, target, cfg, res, system = setup
-    ctrl = ClosedLoopController(model, cfg, mode="mpc")  # defaults: RTI, every step
+    ctrl = ClosedLoopController(model, cfg, mode="mpc", **kw)
     ctrl.install(res, start_step=5, target=target)
-    x = res.X[0]
     L = system.layout
-    z, box = L.unstack(x)
+    z, box = L.unstack(res.X[0])
     for j in range(L.num_frames):
         ctrl.add_state(5 - L.history + j, z[j], box[j])
+    return ctrl, res.X[0]
+
+
+def test_controller_mpc_runs_one_rti_tick_every_step(setup):
+    model, target, cfg, res, system = setup
+    ctrl, x = _engaged_mpc(setup)  # defaults: RTI, every step
+    L = system.layout
     steps = []
     for s in range(5, 5 + res.horizon):
         cmd = ctrl.command(s)
@@ -96,14 +104,9 @@ def test_controller_mpc_runs_one_rti_tick_every_step(setup):
 
 def _run_mpc(setup, plant, **kw) -> tuple[np.ndarray, ClosedLoopController]:
     """Closed loop of the MPC controller on ``plant(x, u) -> x_next``: the commands [N]."""
-    model, target, cfg, res, system = setup
-    ctrl = ClosedLoopController(model, cfg, mode="mpc", **kw)
-    ctrl.install(res, start_step=5, target=target)
-    x = res.X[0]
+    res, system = setup[3], setup[4]
+    ctrl, x = _engaged_mpc(setup, **kw)
     L = system.layout
-    z, box = L.unstack(x)
-    for j in range(L.num_frames):
-        ctrl.add_state(5 - L.history + j, z[j], box[j])
     us = []
     for s in range(5, 5 + res.horizon):
         cmd = ctrl.command(s)
@@ -145,11 +148,7 @@ def test_pipelined_commands_do_not_depend_on_where_the_preparation_runs(setup):
         u_thr, c_thr = _run_mpc(setup, plant, rti_pipeline=True, prepare_pool=pool)
         assert [r.step for r in c_now.replans] == [r.step for r in c_thr.replans]
         # the command of a step returns with the next step's preparation under way
-        c_thr.install(setup[3], start_step=5, target=setup[1])
-        L = system.layout
-        z, box = L.unstack(setup[3].X[0])
-        for j in range(L.num_frames):
-            c_thr.add_state(5 - L.history + j, z[j], box[j])
+        c_thr, _ = _engaged_mpc(setup, rti_pipeline=True, prepare_pool=pool)
         c_thr.command(5)
         assert isinstance(c_thr._pending[1], Future) and c_thr._pending[0] == 6
         c_thr.disengage()  # waits for it
@@ -163,14 +162,9 @@ def test_pipelined_commands_do_not_depend_on_where_the_preparation_runs(setup):
 
 
 def test_a_stale_preparation_falls_back_to_a_tick_from_the_measurement(setup):
-    model, target, cfg, res, system = setup
-    ctrl = ClosedLoopController(model, cfg, mode="mpc", rti_pipeline=True)
-    ctrl.install(res, start_step=5, target=target)
-    x = res.X[0]
+    system = setup[4]
+    ctrl, x = _engaged_mpc(setup, rti_pipeline=True)
     L = system.layout
-    z, box = L.unstack(x)
-    for j in range(L.num_frames):
-        ctrl.add_state(5 - L.history + j, z[j], box[j])
     for s in range(5, 12):
         cmd = ctrl.safe(s, "test: a late state") if s == 8 else ctrl.command(s)
         x = system.f(x, cmd.u)
