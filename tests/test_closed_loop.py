@@ -16,9 +16,9 @@ from rosutil import ROOT, node_env
 MODEL = ROOT / "models" / "reference"
 STEPS = 90
 # Example 2 (mild slope): with the reference model feedback on the projected simulator state
-# ends at 3.28e-3 m from the target against 5.27e-3 m open loop (`make reproduce`, results/;
+# ends at 3.26e-3 m from the target against 5.27e-3 m open loop (`make reproduce`, results/;
 # the lock-step loop is deterministic, so this test reproduces those two runs). Feedback is no
-# better than open loop on 6 of the 16 suite targets (example1 among them since the model was
+# better than open loop on 5 of the 16 suite targets (example1 among them since the model was
 # retrained on the augmented data), and the NumPy rollout path (float64 states) changes plans,
 # so the test pins the default path; a broken gain (sign, layout, clipping) makes feedback
 # diverge from the nominal and fail it.
