@@ -82,7 +82,7 @@ class ClosedLoopController:
                                      u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
                                      brake_time=brake_time, replan_interval=replan_interval,
                                      feedback_gain=cfg.feedback_gain,
-                                     max_feedback=cfg.max_feedback)
+                                     max_feedback=self._max_feedback(mode))
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # the installed or last re-planned result and its start step (MPC warm start)
         self.last_result: tuple[ILQRResult | None, int] = (None, 0)
@@ -103,12 +103,19 @@ class ClosedLoopController:
                         x_max=w.workspace_max_x if cfg.workspace_constraint else None,
                         terminal_speed=cfg.terminal_speed)
 
+    def _max_feedback(self, mode: str | ExecutionMode | None = None) -> float | None:
+        """The feedback bound of ``mode`` (default: the executor's): cfg.max_feedback, none
+        in mpc (gran_ddp.planner.config_for_mode)."""
+        m = self.executor.mode if mode is None else ExecutionMode(mode)
+        return None if m is ExecutionMode.MPC else self.cfg.max_feedback
+
     @property
     def mode(self) -> ExecutionMode:
         return self.executor.mode
 
     def set_mode(self, mode: str) -> None:
         self.executor.mode = ExecutionMode(mode)
+        self.executor.max_feedback = self._max_feedback()
 
     @property
     def engaged(self) -> bool:
@@ -117,6 +124,10 @@ class ClosedLoopController:
     def install(self, result: ILQRResult, start_step: int, target: Target) -> None:
         """Install a plan whose X_bar[0] stacks frames start_step-C..start_step."""
         self._drain()
+        # the execution settings of the cfg this plan was made with (ddp_node sets ctrl.cfg
+        # and the mode per goal)
+        self.executor.feedback_gain = float(self.cfg.feedback_gain)
+        self.executor.max_feedback = self._max_feedback()
         self.executor.set_plan(StoredPlan.from_result(result, start_step))
         self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
         self.rti = None

@@ -185,3 +185,14 @@ def test_controller_passes_max_feedback_to_its_executor(setup):
                                 mode="feedback").executor.max_feedback == 1.5
     assert ClosedLoopController(model, replace(cfg, max_feedback=None),
                                 mode="feedback").executor.max_feedback is None
+    # never in mpc, also when the mode is switched on a controller made for feedback (as
+    # ddp_node does per goal) and a plan is installed
+    assert ClosedLoopController(model, replace(cfg, max_feedback=1.5),
+                                mode="mpc").executor.max_feedback is None
+    ctrl = ClosedLoopController(model, replace(cfg, max_feedback=1.5), mode="feedback")
+    ctrl.set_mode("mpc")
+    ctrl.install(setup[3], start_step=5, target=setup[1])
+    assert ctrl.executor.max_feedback is None
+    ctrl.set_mode("feedback")
+    ctrl.install(setup[3], start_step=5, target=setup[1])
+    assert ctrl.executor.max_feedback == 1.5
