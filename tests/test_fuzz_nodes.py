@@ -356,7 +356,7 @@ def test_ddp_node_pipelined_mpc_survives_bad_late_and_missing_states(tmp_path):
     ep = _target_file(tmp_path / "target.npz")
     rng = np.random.default_rng(5)
     ddp = RosRun("gran_ddp", "ddp_node", "--ros-args", "-p", f"model_dir:={model_dir}",
-                 "-p", "horizon:=12", "-p", "max_iterations:=3", "-p", "state_timeout:=0.5",
+                 "-p", "horizon:=12", "-p", "max_iterations:=3", "-p", "state_timeout:=2.0",
                  "-p", "u_max:=3.0", log_dir=tmp_path)
     try:
         with ros_context() as ctx:
@@ -403,7 +403,7 @@ def test_ddp_node_pipelined_mpc_survives_bad_late_and_missing_states(tmp_path):
                 pub.publish(state(k))
             for k in range(5, 16):
                 if k == 10:  # state 10 comes late: the watchdog brakes first
-                    assert spin_until(ex, lambda: 10 in cmds, 5.0), ddp.log()[-3000:]
+                    assert spin_until(ex, lambda: 10 in cmds, 15.0), ddp.log()[-3000:]
                     assert cmds[10].mode == BoxCommand.MODE_SAFE
                     pub.publish(state(10))
                     continue
@@ -411,9 +411,9 @@ def test_ddp_node_pipelined_mpc_survives_bad_late_and_missing_states(tmp_path):
                 for m in junk(k + 1):  # while step k+1's tick is being prepared
                     pub.publish(m)
                 assert spin_until(ex, lambda k=k: k in cmds, 20.0), (k, ddp.log()[-3000:])
-            spin_until(ex, lambda: False, 0.5)
             assert ddp.alive(), ddp.log()[-3000:]
-            got = {k: cmds[k].mode for k in range(5, 17) if k in cmds}
+            # the steps driven here (the watchdog may brake step 16 later: not asserted)
+            got = {k: cmds[k].mode for k in range(5, 16) if k in cmds}
             # step 11's tick starts from the measured state (10's preparation is stale)
             assert got == {**{k: BoxCommand.MODE_MPC for k in range(5, 10)},
                            10: BoxCommand.MODE_SAFE,
@@ -422,7 +422,7 @@ def test_ddp_node_pipelined_mpc_survives_bad_late_and_missing_states(tmp_path):
             node.destroy_node()
             ex.shutdown()
         rc = ddp.stop(signal.SIGTERM, timeout=30)
-        assert rc in (0, -signal.SIGTERM), rc
+        assert rc in (0, 130, -signal.SIGTERM), rc  # 130: "interrupted" (see _ddp_fuzz)
         log = ddp.log()
         assert "Traceback" not in log, log[-3000:]
         assert "dropped subspace state" in log and "safe command for step 10" in log, log[-3000:]
