@@ -31,7 +31,7 @@ import numpy as np
 from gran_ddp.box_guard import BoxGuard
 from gran_ddp.execution import Command, ExecutionMode, PlanExecutor, StoredPlan
 from gran_ddp.ilqr import ILQRResult
-from gran_ddp.planner import PlannerConfig, plan
+from gran_ddp.planner import PlannerConfig, config_for_mode, plan
 from gran_ddp.targets import Target
 
 
@@ -107,7 +107,7 @@ class ClosedLoopController:
         """The feedback bound of ``mode`` (default: the executor's): cfg.max_feedback, none
         in mpc (gran_ddp.planner.config_for_mode)."""
         m = self.executor.mode if mode is None else ExecutionMode(mode)
-        return None if m is ExecutionMode.MPC else self.cfg.max_feedback
+        return config_for_mode(self.cfg, m.value).max_feedback
 
     @property
     def mode(self) -> ExecutionMode:
@@ -132,14 +132,12 @@ class ClosedLoopController:
         self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
         self.rti = None
         if self.mode is ExecutionMode.MPC and self.mpc_scheme == "rti":
-            from gran_ddp.granular_system import GranularSystem
             from gran_ddp.ilqr import ILQROptions
             from gran_ddp.planner import mpc_cost_factory
             from gran_ddp.rti import RealTimeIteration
 
             self.rti = RealTimeIteration(
-                GranularSystem(self.model), mpc_cost_factory(self.model, target, self.cfg,
-                                                             result),
+                self.system, mpc_cost_factory(self.model, target, self.cfg, result),
                 ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max))
             self.rti.reset(result, start_step)
         self.guard = self._make_guard()  # from the cfg of this plan
