@@ -86,6 +86,8 @@ else
 fi
 stage baselines ros2 run gran_eval target_baselines --targets "$OUT/targets/eval" \
   --model "$MODEL" --out "$OUT/baselines.json"
+stage own_motion ros2 run gran_ddp own_motion --model "$MODEL" --targets "$OUT/targets/eval" \
+  --out "$OUT/own_motion.json"
 # a failed case is a result (recorded, shown as FAIL), not a reason to stop
 # shellcheck disable=SC2086
 stage suite bash -c 'ros2 run gran_eval suite "$@" || echo "reproduce: suite: some cases failed (see suite_results.json)" >&2' \
@@ -96,7 +98,7 @@ stage settle bash -c 'ros2 run gran_eval settle "$@" || echo "reproduce: settle:
 model_eval=()
 [[ -f "$MODEL/evaluation/evaluation.json" ]] && model_eval=(--model-eval "$MODEL/evaluation")
 ros2 run gran_eval results --suite "$OUT/suite" --baselines "$OUT/baselines.json" \
-  "${model_eval[@]}" --timings "$TIMINGS" --out "$RESULTS"
+  "${model_eval[@]}" --own-motion "$OUT/own_motion.json" --timings "$TIMINGS" --out "$RESULTS"
 if [[ "$SPLICE_README" == 1 ]]; then
   python3 "$ROOT/scripts/readme_results.py" --results "$RESULTS/results.json"
 fi

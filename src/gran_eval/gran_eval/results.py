@@ -4,15 +4,18 @@ item 7).
 Inputs: a suite directory (OUT/suite_results.json of `ros2 run gran_eval suite`, each
 successful case with report/metrics.json and, after `ros2 run gran_eval settle --suite OUT`,
 its "settled" document), the per-target baselines of `ros2 run gran_eval target_baselines`,
-optionally the model's evaluation JSON (`ros2 run gran_model evaluate`) and the stage wall
-times of `make reproduce` (a JSON {stage: seconds}).
+optionally the model's evaluation JSON (`ros2 run gran_model evaluate`), the stage wall
+times of `make reproduce` (a JSON {stage: seconds}) and the model on the targets' own motions
+(`ros2 run gran_ddp own_motion`: how far the model's prediction of the motion that made a
+target ends from it, the model error a plan inherits).
 
 Outputs (``--out DIR``): results.json (``FORMAT``; every number the tables show, in mm where
 the key ends in _mm), RESULTS.md (the tables and the must-show criteria of issue 12 as
 PASS/FAIL lines) and figures (ad_per_target.png: A-D per target and mode with the do-nothing
 and A-B baselines; settled.png: A-D at the final frame vs settled, best mode).
 
-Per target: do nothing, A-B (PCA floor), own motion, A-D of each mode (final frame), settled
+Per target: do nothing, A-B (PCA floor), own motion (re-simulated; and through the model
+when given), A-D of each mode (final frame), settled
 A-D, final box speed, max |x - centre|, max |u| of the best mode, and A-D / do nothing. The
 best mode is the one with the lowest median A-D over the evaluation targets. Targets of the
 tuning split are tabled but kept out of the criteria.
@@ -108,10 +111,18 @@ def _median(xs: Sequence[float]) -> float | None:
 def build_results(suite: Mapping[str, Any], baselines: Mapping[str, Any],
                   model_eval: Mapping[str, Any] | None = None,
                   timings: Mapping[str, float] | None = None,
+                  model_own_motion: Mapping[str, Any] | None = None,
                   u_max: float = U_MAX, terminal_speed: float = TERMINAL_SPEED,
                   workspace: tuple[float, float] = WORKSPACE) -> dict[str, Any]:
     """The results document from a suite_results.json, a target_baselines JSON, optionally
-    a model evaluation.json and stage timings {stage: s} (module docstring)."""
+    a model evaluation.json, stage timings {stage: s} and the model on the targets' own
+    motions (a gran_ddp.own_motion document; module docstring)."""
+    own_model: Mapping[str, Any] = {}
+    if model_own_motion is not None:
+        own_model = model_own_motion.get("targets")
+        if not isinstance(own_model, dict):
+            raise ResultsError("own motion: no 'targets' object (not a gran_ddp.own_motion "
+                               "JSON?)")
     base = baselines.get("targets")
     if not isinstance(base, dict):
         raise ResultsError("baselines: no 'targets' object (not a target_baselines JSON?)")
@@ -144,6 +155,7 @@ def build_results(suite: Mapping[str, Any], baselines: Mapping[str, Any],
             "A_B_mm": _mm((b.get("A_B") or {}).get("rmse")),
             "own_motion_mm": _mm(b["own_motion"]["rmse"]),
             "own_motion_max_dev_mm": _mm(b["own_motion"].get("max_dev")),
+            "model_own_motion_mm": _mm((own_model.get(name) or {}).get("model_vs_target")),
             "modes": runs[name]})
     ev = [t for t in targets if t["split"] != "tuning"]
 
@@ -189,6 +201,10 @@ def build_results(suite: Mapping[str, Any], baselines: Mapping[str, Any],
                    "workspace": list(workspace)},
         "targets": targets, "summary": summary,
         "model_eval": model_summary(model_eval) if model_eval else None,
+        "model_own_motion": None if model_own_motion is None else {
+            "model": model_own_motion.get("model"),
+            "median_mm": _median([t["model_own_motion_mm"] for t in ev
+                                  if t["model_own_motion_mm"] is not None])},
         "timings": dict(timings) if timings else None}
     doc["criteria"] = criteria(doc)
     return doc
@@ -305,7 +321,9 @@ def target_table(doc: Mapping[str, Any]) -> str:
     """Per-target table (mm unless stated): baselines, A-D per mode, best mode's settled A-D,
     ratio to do nothing, final box speed, max |x - centre|, max |u|; then median and worst."""
     modes, best = doc["modes"], doc["best_mode"]
+    with_model = doc.get("model_own_motion") is not None
     head = (["target", "do nothing", "A-B floor", "own motion"]
+            + (["model on own motion"] if with_model else [])
             + [MODE_TITLES[m] for m in modes]
             + [f"settled ({MODE_TITLES.get(best, '-')})", "best / do nothing",
                "final speed [m/s]", "max abs(x - c) [m]", "max abs(u) [m/s^2]"])
@@ -314,6 +332,7 @@ def target_table(doc: Mapping[str, Any]) -> str:
         b = t["best"]
         name = t["name"] + (" (tuning)" if t["split"] == "tuning" else "")
         cells = [name, _c(t["do_nothing_mm"]), _c(t["A_B_mm"]), _c(t["own_motion_mm"], 4)]
+        cells += [_c(t.get("model_own_motion_mm"))] if with_model else []
         cells += [_cell(t, m) for m in modes]
         cells += [_c(b.get("A_D_settled_mm")), _c(b.get("ratio"), 3),
                   _c(b.get("final_speed"), 4), _c(b.get("max_abs_offset"), 3),
@@ -322,7 +341,11 @@ def target_table(doc: Mapping[str, Any]) -> str:
     S = doc["summary"]
     for what, key, rkey in (("median", "median_A_D_mm", "median_ratio"),
                             ("worst", "worst_A_D_mm", "worst_ratio")):
-        cells = [f"**{what}**", "", "", ""] + [_c(S[m][key]) for m in modes]
+        cells = [f"**{what}**", "", "", ""]
+        if with_model:
+            own = doc["model_own_motion"]
+            cells.append(_c(own["median_mm"]) if what == "median" else "")
+        cells += [_c(S[m][key]) for m in modes]
         sk = "median_settled_mm" if what == "median" else "worst_settled_mm"
         cells += [_c(S.get(best, {}).get(sk)), _c(S.get(best, {}).get(rkey), 3), "", "", ""]
         lines.append("| " + " | ".join(cells) + " |")
@@ -503,6 +526,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model-eval", default=None,
                    help="gran_model evaluate output (evaluation.json or its directory)")
     p.add_argument("--timings", default=None, help="JSON {stage: wall seconds}")
+    p.add_argument("--own-motion", default=None,
+                   help="`ros2 run gran_ddp own_motion` JSON: the model on the targets' own "
+                        "motions (a column of the per-target table)")
     p.add_argument("--out", required=True, help="results directory")
     p.add_argument("--no-figures", action="store_true")
     args = p.parse_args(argv)
@@ -516,7 +542,8 @@ def main(argv: list[str] | None = None) -> int:
             model_eval = _load_json(mp / "evaluation.json" if mp.is_dir() else mp,
                                     "model evaluation")
         timings = _load_json(args.timings, "timings") if args.timings else None
-        doc = build_results(suite, baselines, model_eval, timings)
+        own = _load_json(args.own_motion, "own motion") if args.own_motion else None
+        doc = build_results(suite, baselines, model_eval, timings, own)
         paths = write_results(doc, args.out, figures=not args.no_figures)
     except (ResultsError, KeyError, TypeError) as err:
         print(f"results: {err}", file=sys.stderr)

@@ -167,3 +167,24 @@ def test_cli_writes_json_markdown_and_figures(tmp_path):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     assert main(["--suite", str(tmp_path / "s"), "--baselines", str(tmp_path / "t.json"),
                  "--out", str(out)]) == 2
+
+
+def test_model_on_own_motion_column():
+    own = {"format": "gran_ddp.own_motion/1", "model": "abc", "targets": {
+        "t1": {"model_vs_target": 0.004}, "t2": {"model_vs_target": 0.008},
+        "t3": {"model_vs_target": 0.012}}}
+    doc = build_results(make_suite(), make_baselines(), model_own_motion=own)
+    assert [t["model_own_motion_mm"] for t in doc["targets"]] == [4.0, 8.0, 12.0]
+    assert doc["model_own_motion"] == {"model": "abc", "median_mm": pytest.approx(8.0)}
+    md = readme_block(doc)
+    assert "model on own motion" in md and "| t3 | 40.00 | 2.00 | 0.0000 | 12.00 |" in md, md
+    plain = build_results(make_suite(), make_baselines())
+    assert plain["model_own_motion"] is None
+    assert "model on own motion" not in readme_block(plain)
+    partial = copy.deepcopy(own)
+    del partial["targets"]["t2"]
+    doc = build_results(make_suite(), make_baselines(), model_own_motion=partial)
+    assert doc["targets"][1]["model_own_motion_mm"] is None
+    assert doc["model_own_motion"]["median_mm"] == pytest.approx(8.0)  # of 4 and 12
+    with pytest.raises(ResultsError, match="own motion"):
+        build_results(make_suite(), make_baselines(), model_own_motion={"targets": []})

@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--limit", type=int, default=None, help="use only the first N episodes")
+    p.add_argument("--init", default=None, metavar="MODEL_DIR",
+                   help="fine-tune this model: keep its PCA basis, start from its weights and "
+                        "statistics (its GNN configuration must match the network arguments)")
     g = p.add_argument_group("subspace")
     g.add_argument("--modes", type=int, default=d.num_modes, help="PCA modes")
     g.add_argument("--variance", type=float, default=None,
@@ -102,13 +105,20 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         cfg = config_from_args(args)
+        init_model = None
+        if args.init is not None:
+            from gran_model.model_io import ModelLoadError, load_model
+            try:
+                init_model = load_model(args.init, device=cfg.device)
+            except ModelLoadError as exc:
+                raise ValueError(f"--init {args.init}: {exc}") from exc
         episodes, info = load_dataset(args.data, limit=args.limit)
         rank = int(os.environ.get("RANK", "0"))
         if rank == 0:
             print(f"train: {len(episodes)} episodes from {args.data}", file=sys.stderr)
         result = train(episodes, cfg, args.out, resume=args.resume, dataset_info=info,
                        command_line=shlex.join(["train", *argv]),
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, init_model=init_model)
     except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"train: error: {exc}", file=sys.stderr)
         return 2

@@ -192,6 +192,44 @@ def test_cli_train_and_evaluate(tmp_path, capsys):
     assert "error" in capsys.readouterr().err
 
 
+def test_cli_fine_tune_from_init_model(tmp_path, capsys):
+    """`train --init M`: the PCA basis of M is kept, its weights are epoch 0, the metadata
+    names M; a network argument that differs from M's is refused naming the field."""
+    import numpy as np
+
+    from gran_model.model_io import load_model
+    from gran_model.train_cli import main as train_main
+
+    data = save_dataset_npz(tmp_path / "data", make_synthetic_episodes(
+        num_episodes=4, num_particles=20, hidden_modes=2, frames=20, seed=5))
+    more = save_dataset_npz(tmp_path / "more", make_synthetic_episodes(
+        num_episodes=5, num_particles=20, hidden_modes=2, frames=20, seed=6))
+    net = ["--modes", "4", "--box-particles", "4", "--latent", "8", "--hidden", "8",
+           "--threads", "1", "--no-progress", "--val-fraction", "0.25"]
+    base = tmp_path / "base"
+    assert train_main(["--data", str(data), "--out", str(base), "--epochs", "2", *net]) == 0
+    tuned = tmp_path / "tuned"
+    assert train_main(["--data", str(more), "--out", str(tuned), "--epochs", "2",
+                       "--lr", "3e-4", "--init", str(base), *net]) == 0
+    m0, m1 = load_model(base), load_model(tuned)
+    np.testing.assert_array_equal(m0.pca.W, m1.pca.W)
+    np.testing.assert_array_equal(m0.pca.mean, m1.pca.mean)
+    meta = json.loads((tuned / "metadata.json").read_text())
+    assert meta["training"]["init_model"] == m0.model_id
+    assert m1.model_id != m0.model_id
+    log = (tuned / "train_log.csv").read_text().splitlines()
+    assert log[1].split(",")[0] == "0"  # the initial model is evaluated as epoch 0
+    capsys.readouterr()
+    bad = [a if a != "8" else "16" for a in net]  # --latent 16 --hidden 16
+    assert train_main(["--data", str(more), "--out", str(tmp_path / "bad"), "--epochs", "1",
+                       "--init", str(base), *bad]) == 2
+    err = capsys.readouterr().err
+    assert "cannot fine-tune" in err and "latent" in err, err
+    assert train_main(["--data", str(more), "--out", str(tmp_path / "bad2"),
+                       "--init", str(tmp_path / "missing"), *net]) == 2
+    assert "--init" in capsys.readouterr().err
+
+
 def test_bad_training_config_is_rejected(nonlinear_episodes, tmp_path):
     with pytest.raises(ValueError, match="device must be"):
         TrainConfig(device="tpu")

@@ -114,16 +114,18 @@ def small_design() -> list[EpisodeSpec]:
     return grid_design([0.35, 0.45], [1.5, 3.0], 2)
 
 
-def planner_design(per_family: int = 6, seed_offset: int = 10_000) -> list[EpisodeSpec]:
+def planner_design(per_family: int = 6, seed_offset: int = 10_000,
+                   prefix: str = "pl") -> list[EpisodeSpec]:
     """Planner-like episodes: widths x FAMILIES x per_family seeds (96 by default); even
-    seeds end at rest. Seeds start at seed_offset, apart from the paper grid's."""
+    seeds end at rest. Seeds start at seed_offset, apart from the paper grid's; episode ids
+    start with `prefix`."""
     specs = []
     idx = 0
     for w in DEFAULT_WIDTHS:
         for fam in FAMILIES:
             for j in range(per_family):
                 seed = seed_offset + idx
-                eid = f"pl{idx:04d}_w{round(w * 1000):03d}_{fam}{j:d}"
+                eid = f"{prefix}{idx:04d}_w{round(w * 1000):03d}_{fam}{j:d}"
                 specs.append(EpisodeSpec(eid, float(w), 0.0, 0.0, seed, fam))
                 idx += 1
     return specs
@@ -134,13 +136,25 @@ def augmented_design() -> list[EpisodeSpec]:
     return default_design() + planner_design()
 
 
+def planner_more_design() -> list[EpisodeSpec]:
+    """192 further planner-like episodes (12 seeds per width and family, seeds from 20000,
+    ids "pm..."), disjoint from planner_design's."""
+    return planner_design(per_family=12, seed_offset=20_000, prefix="pm")
+
+
+def augmented_plus_design() -> list[EpisodeSpec]:
+    """augmented (420) plus planner_more (192): 612 episodes, 288 of them planner-like."""
+    return augmented_design() + planner_more_design()
+
+
 DESIGNS = {"default": default_design, "medium": medium_design, "small": small_design,
-           "planner": planner_design, "augmented": augmented_design}
+           "planner": planner_design, "augmented": augmented_design,
+           "planner_more": planner_more_design, "augmented_plus": augmented_plus_design}
 
 
 def get_design(name: str) -> list[EpisodeSpec]:
-    """Design by name: "default" (324), "medium" (48), "small" (8), "planner" (96) or
-    "augmented" (420)."""
+    """Design by name: "default" (324), "medium" (48), "small" (8), "planner" (96),
+    "augmented" (420), "planner_more" (192) or "augmented_plus" (612)."""
     if name not in DESIGNS:
         raise ValueError(f"design {name!r} is unknown: choose one of {sorted(DESIGNS)}")
     return DESIGNS[name]()

@@ -58,7 +58,10 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="dataset directory (created/resumed)")
     parser.add_argument("--design", default="default", choices=sorted(DESIGNS),
-                        help="episode design: default (324, the paper's), medium (48), small (8)")
+                        help="episode design: default (324, the paper's), medium (48), small "
+                             "(8), planner (96 planner-like), augmented (default + planner), "
+                             "planner_more (192 further planner-like), augmented_plus "
+                             "(augmented + planner_more)")
     parser.add_argument("--material", default="ngf", choices=["ngf", "dp"])
     add_engine_arguments(parser, workers_help="local worker processes, or the CPUs of the "
                          "private Ray instance (--engine ray without --address)")

@@ -81,3 +81,14 @@ def test_planner_and_augmented_designs():
     d = get_design("default")
     assert all(s.family == "sinusoid" for s in d)
     assert EpisodeSpec(**d[0].to_dict()) == d[0]
+
+
+def test_augmented_plus_extends_augmented_with_new_seeds():
+    aug, more, plus = (get_design(n) for n in ("augmented", "planner_more", "augmented_plus"))
+    assert len(more) == 192 and len(plus) == 612 and plus[:420] == aug
+    assert {s.family for s in more} == set(FAMILIES)
+    assert len({s.seed for s in plus}) == 612 and len({s.episode_id for s in plus}) == 612
+    assert all(s.episode_id.startswith("pm") for s in more)
+    # the 96 episodes of planner_design keep their ids and seeds (data/augmented is reused)
+    assert [(s.episode_id, s.seed) for s in planner_design()] == [
+        (s.episode_id, s.seed) for s in aug[324:]]

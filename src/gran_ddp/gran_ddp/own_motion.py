@@ -1,0 +1,75 @@
+"""The learned model on the targets' own motions: how far the model's prediction of the very
+motion that made a target ends from that target.
+
+A target is made by the simulator from a recorded box motion, so re-simulating that motion
+lands on the target exactly (gran_eval.target_baselines, "own motion"). Rolling the learned
+model out from the target's initial frames with the same commands measures what the planner
+can at best expect from its model on that target: a plan that the model says reaches the
+target is off by about this much in the simulator, and a model that mispredicts the own
+motion leaves the planner searching for a different one. Per target (full space, particles
+matched by index, frame N = the target frame)::
+
+    model_vs_target   RMSE between the model's reconstructed frame N and the target cloud A
+    model_vs_floor    the same against A reconstructed through the PCA basis (B), i.e. the
+                      model's error in the subspace without the reconstruction floor
+
+Lengths in m.  The output document ``{"format": FORMAT, "model": id, "targets": {name:
+{"model_vs_target", "model_vs_floor", "steps", "split"}}}`` is read by gran_eval.results.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gran_ddp.granular_system import GranularSystem
+from gran_ddp.planner import initial_state
+from gran_ddp.targets import Target, TargetError
+
+FORMAT = "gran_ddp.own_motion/1"
+
+__all__ = ["FORMAT", "own_motion_error", "own_motion_errors"]
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+
+
+def own_motion_error(model: Any, target: Target, system: GranularSystem | None = None,
+                     ) -> dict[str, float]:
+    """Model rollout of ``target.reference_accels`` [N] (m/s^2) from the target's initial
+    frames; returns {"model_vs_target", "model_vs_floor"} in m and "steps" N. Raises
+    TargetError when the target records no motion or does not fit the model."""
+    if target.reference_accels is None:
+        raise TargetError(f"target {target.name!r} records no motion (reference_accels)")
+    target.check(model.pca.num_particles)
+    system = GranularSystem(model) if system is None else system
+    U = np.asarray(target.reference_accels, dtype=np.float64).reshape(-1, 1)
+    if U.shape[0] < 1 or not np.all(np.isfinite(U)):
+        raise TargetError(f"target {target.name!r}: reference_accels must be finite and "
+                          f"non-empty, got shape {U.shape}")
+    x0 = initial_state(model, target)
+    X = system.fast.rollout(x0[None], U[None])
+    X = np.asarray(X.detach().cpu().numpy() if hasattr(X, "detach") else X,
+                   dtype=np.float64)[0]
+    layout = system.layout
+    predicted = model.pca.reconstruct(layout.unstack(X[-1])[0][-1])   # [P, 2]
+    floor = model.pca.reconstruct(model.pca.project(target.positions))
+    return {"model_vs_target": _rmse(predicted, target.positions),
+            "model_vs_floor": _rmse(predicted, floor), "steps": int(U.shape[0])}
+
+
+def own_motion_errors(model: Any, files: Sequence[str | Path]) -> dict[str, Any]:
+    """The document of the module docstring for the target files ``files``."""
+    from gran_ddp.targets import load_target
+
+    system = GranularSystem(model)
+    out: dict[str, Any] = {}
+    for f in files:
+        target = load_target(f)
+        row = own_motion_error(model, target, system)
+        row["split"] = target.meta.get("split")
+        out[target.name] = row
+    return {"format": FORMAT, "model": model.model_id, "targets": out}

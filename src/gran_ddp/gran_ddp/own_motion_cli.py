@@ -1,0 +1,55 @@
+"""`ros2 run gran_ddp own_motion --model M --targets DIR [...] --out FILE.json`: the learned
+model's prediction of every target's own motion against the target (gran_ddp.own_motion).
+
+Prints a line per target (mm) and the median; writes the JSON document that
+`ros2 run gran_eval results --own-motion FILE.json` adds to the results tables. Exit status 0
+done, 2 bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy()  # torch/BLAS/Taichi threads: $GRAN_THREADS, default 1
+    p = argparse.ArgumentParser(prog="own_motion", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="model directory")
+    p.add_argument("--targets", required=True, nargs="+",
+                   help="target .npz files or directories (a suite root: its eval/)")
+    p.add_argument("--out", default=None, help="JSON file to write")
+    args = p.parse_args(argv)
+
+    import numpy as np
+
+    from gran_ddp.own_motion import own_motion_errors
+    from gran_ddp.targets import TargetError, expand_target_items
+    from gran_model.model_io import ModelLoadError, load_model
+
+    try:
+        model = load_model(args.model)
+        files = expand_target_items(args.targets, presets=False, suite_split="eval")
+        if not files:
+            raise TargetError(f"no target files in {args.targets}")
+        doc = own_motion_errors(model, files)
+    except (ModelLoadError, TargetError, OSError) as err:
+        print(f"own_motion: {err}", file=sys.stderr)
+        return 2
+    rows = doc["targets"]
+    for name, r in rows.items():
+        print(f"{name:20s} model vs target {1e3 * r['model_vs_target']:7.2f} mm   "
+              f"vs floor {1e3 * r['model_vs_floor']:7.2f} mm")
+    med = float(np.median([r["model_vs_target"] for r in rows.values()]))
+    print(f"median model vs target over {len(rows)} targets: {1e3 * med:.2f} mm")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(doc, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
