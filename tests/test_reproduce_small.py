@@ -12,7 +12,8 @@ import pytest
 
 from rosutil import ROOT, node_env
 
-STAGES = ("dataset", "train", "model_evaluation", "targets", "baselines", "suite", "settle")
+STAGES = ("dataset", "train", "model_evaluation", "targets", "baselines", "own_motion", "suite",
+          "settle")
 
 
 @pytest.mark.slow
@@ -50,6 +51,10 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert all(r["reachable"] and r["own_motion"]["max_dev"] == 0.0
                for r in base["targets"].values())
     assert doc["model_eval"] is not None and len(doc["criteria"]) == 13
+    # the model on the targets' own motions: one finite value per target, and its median
+    own = [t["model_own_motion_mm"] for t in doc["targets"]]
+    assert all(v is not None and v >= 0 for v in own), own
+    assert doc["model_own_motion"]["median_mm"] is not None
     md = (results / "RESULTS.md").read_text()
     assert "| jab_neg |" in md and "## Must show (issue 12)" in md
     assert (results / "ad_per_target.png").is_file() and (results / "settled.png").is_file()
