@@ -13,6 +13,9 @@ matched by index, frame N = the target frame)::
     model_vs_floor    the same against A reconstructed through the PCA basis (B), i.e. the
                       model's error in the subspace without the reconstruction floor
 
+:func:`own_motion_trajectory` re-simulates the motion and gives the same error per frame
+against the simulator (where along the motion the model departs from it).
+
 Lengths in m.  The output document ``{"format": FORMAT, "model": id, "targets": {name:
 {"model_vs_target", "model_vs_floor", "steps", "split"}}}`` is read by gran_eval.results.
 """
@@ -30,11 +33,57 @@ from gran_ddp.targets import Target, TargetError
 
 FORMAT = "gran_ddp.own_motion/1"
 
-__all__ = ["FORMAT", "own_motion_error", "own_motion_errors"]
+__all__ = ["FORMAT", "own_motion_error", "own_motion_errors", "own_motion_trajectory"]
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+
+
+def _model_rollout(model: Any, target: Target, system: GranularSystem) -> np.ndarray:
+    """Stacked states [N + 1, n] of the model driven by the target's own commands [N]."""
+    if target.reference_accels is None:
+        raise TargetError(f"target {target.name!r} records no motion (reference_accels)")
+    target.check(model.pca.num_particles)
+    U = np.asarray(target.reference_accels, dtype=np.float64).reshape(-1, 1)
+    if U.shape[0] < 1 or not np.all(np.isfinite(U)):
+        raise TargetError(f"target {target.name!r}: reference_accels must be finite and "
+                          f"non-empty, got shape {U.shape}")
+    x0 = initial_state(model, target)
+    X = system.fast.rollout(x0[None], U[None])
+    return np.asarray(X.detach().cpu().numpy() if hasattr(X, "detach") else X,
+                      dtype=np.float64)[0]
+
+
+def own_motion_trajectory(model: Any, target: Target, system: GranularSystem | None = None,
+                          ) -> dict[str, np.ndarray]:
+    """Per frame k = 0..N of the controlled motion: {"model_vs_sim" [N + 1], "floor" [N + 1]}
+    (m), the model's reconstructed cloud vs the simulator's re-simulation of the target's own
+    motion (its recorded config and seed), and that frame's PCA reconstruction floor; and
+    "accel" [N] (m/s^2). Raises TargetError when the target records no motion or config."""
+    from gran_sim.config import ConfigError, SimConfig
+    from gran_sim.episodes import run_episodes
+
+    system = GranularSystem(model) if system is None else system
+    X = _model_rollout(model, target, system)
+    cfg_dict = target.meta.get("config")
+    if not isinstance(cfg_dict, dict):
+        raise TargetError(f"target {target.name!r} records no simulator config: it cannot be "
+                          "re-simulated")
+    try:
+        cfg = SimConfig.from_dict(cfg_dict)
+    except ConfigError as err:
+        raise TargetError(f"target {target.name!r}: recorded config refused: {err}") from err
+    C1 = int(cfg.settle_frames)
+    U = np.asarray(target.reference_accels, dtype=np.float64).reshape(-1)
+    acc = np.concatenate([np.zeros(C1 - 1), U])[None]
+    ep = run_episodes(cfg, acc, [int(target.meta.get("seed", 0))],
+                      widths=[float(target.box_width or cfg.scene.box_width)], batch_size=1)[0]
+    sim = np.asarray(ep.positions[C1 - 1:C1 + len(U)], dtype=np.float64)  # [N + 1, P, 2]
+    pred = model.pca.reconstruct(np.stack([system.layout.unstack(x)[0][-1] for x in X]))
+    floor = model.pca.reconstruct(model.pca.project(sim))
+    rms = lambda a, b: np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1), axis=-1))  # noqa: E731
+    return {"model_vs_sim": rms(pred, sim), "floor": rms(floor, sim), "accel": U}
 
 
 def own_motion_error(model: Any, target: Target, system: GranularSystem | None = None,
@@ -42,23 +91,13 @@ def own_motion_error(model: Any, target: Target, system: GranularSystem | None =
     """Model rollout of ``target.reference_accels`` [N] (m/s^2) from the target's initial
     frames; returns {"model_vs_target", "model_vs_floor"} in m and "steps" N. Raises
     TargetError when the target records no motion or does not fit the model."""
-    if target.reference_accels is None:
-        raise TargetError(f"target {target.name!r} records no motion (reference_accels)")
-    target.check(model.pca.num_particles)
     system = GranularSystem(model) if system is None else system
-    U = np.asarray(target.reference_accels, dtype=np.float64).reshape(-1, 1)
-    if U.shape[0] < 1 or not np.all(np.isfinite(U)):
-        raise TargetError(f"target {target.name!r}: reference_accels must be finite and "
-                          f"non-empty, got shape {U.shape}")
-    x0 = initial_state(model, target)
-    X = system.fast.rollout(x0[None], U[None])
-    X = np.asarray(X.detach().cpu().numpy() if hasattr(X, "detach") else X,
-                   dtype=np.float64)[0]
+    X = _model_rollout(model, target, system)
     layout = system.layout
     predicted = model.pca.reconstruct(layout.unstack(X[-1])[0][-1])   # [P, 2]
     floor = model.pca.reconstruct(model.pca.project(target.positions))
     return {"model_vs_target": _rmse(predicted, target.positions),
-            "model_vs_floor": _rmse(predicted, floor), "steps": int(U.shape[0])}
+            "model_vs_floor": _rmse(predicted, floor), "steps": int(X.shape[0] - 1)}
 
 
 def own_motion_errors(model: Any, files: Sequence[str | Path]) -> dict[str, Any]:

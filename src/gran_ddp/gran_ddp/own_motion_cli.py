@@ -22,6 +22,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--targets", required=True, nargs="+",
                    help="target .npz files or directories (a suite root: its eval/)")
     p.add_argument("--out", default=None, help="JSON file to write")
+    p.add_argument("--trajectory", type=int, default=0, metavar="EVERY",
+                   help="also re-simulate each motion and print the model's error against the "
+                        "simulator every EVERY frames (0: no)")
     args = p.parse_args(argv)
 
     import numpy as np
@@ -43,6 +46,26 @@ def main(argv: list[str] | None = None) -> int:
     for name, r in rows.items():
         print(f"{name:20s} model vs target {1e3 * r['model_vs_target']:7.2f} mm   "
               f"vs floor {1e3 * r['model_vs_floor']:7.2f} mm")
+    if args.trajectory > 0:
+        from gran_ddp.own_motion import own_motion_trajectory
+        from gran_ddp.targets import load_target
+        for f in files:
+            t = load_target(f)
+            try:
+                tr = own_motion_trajectory(model, t)
+            except TargetError as err:
+                print(f"own_motion: {err}", file=sys.stderr)
+                return 2
+            ks = range(0, len(tr["model_vs_sim"]), args.trajectory)
+            print(f"{t.name}: frame k of the motion / model vs simulator [mm] / PCA floor [mm]"
+                  " / command u_k [m/s^2]")
+            for label, vals, fmt in (("k", list(ks), "{:6d}"),
+                                     ("model", [1e3 * tr["model_vs_sim"][k] for k in ks],
+                                      "{:6.1f}"),
+                                     ("floor", [1e3 * tr["floor"][k] for k in ks], "{:6.1f}"),
+                                     ("u", [tr["accel"][k] if k < len(tr["accel"]) else 0.0
+                                            for k in ks], "{:6.1f}")):
+                print(f"  {label:6s}" + "".join(fmt.format(v) for v in vals))
     med = float(np.median([r["model_vs_target"] for r in rows.values()]))
     print(f"median model vs target over {len(rows)} targets: {1e3 * med:.2f} mm")
     if args.out:

@@ -91,3 +91,28 @@ def test_cli_writes_the_document(model, model_dir, episode, tmp_path, capsys):
     assert "median model vs target over 1 targets" in capsys.readouterr().out
     assert main(["--model", str(model_dir), "--targets", str(tmp_path / "none")]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_trajectory_re_simulates_the_target(model):
+    """The per-frame error's last entry is the final-frame error against the target (the
+    re-simulation is bitwise the target's episode), the floor is the PCA's own error, and a
+    target without a recorded config is refused."""
+    from gran_ddp.own_motion import own_motion_trajectory
+    from gran_ddp.targets import make_target
+    from gran_sim.config import SimConfig
+
+    cfg = SimConfig().with_overrides(scene={"n_particles": model.pca.num_particles})
+    accels = np.array([2.0] * 4 + [-2.0] * 4 + [0.0] * 4)
+    t = make_target("short", accels, cfg, seed=1, width=0.3)
+    tr = own_motion_trajectory(model, t)
+    assert tr["model_vs_sim"].shape == (13,) and tr["floor"].shape == (13,)
+    final = own_motion_error(model, t)
+    assert tr["model_vs_sim"][-1] == pytest.approx(final["model_vs_target"], rel=1e-12)
+    floor = model.pca.reconstruct(model.pca.project(t.positions))
+    assert tr["floor"][-1] == pytest.approx(
+        float(np.sqrt(np.mean(np.sum((floor - t.positions) ** 2, -1)))), rel=1e-12)
+    # frame 0 is the model's own initial state: its error is the floor of that frame
+    assert tr["model_vs_sim"][0] == pytest.approx(tr["floor"][0], rel=1e-5)
+    t.meta.pop("config")
+    with pytest.raises(TargetError, match="no simulator config"):
+        own_motion_trajectory(model, t)
