@@ -1,0 +1,66 @@
+"""The committed reference model on a known answer of the physics: sand at rest in a box at
+rest stays at rest.
+
+The start is a target cloud of the presets (the simulator's sand after it settled, box at
+rest) repeated over the C+1 history frames, i.e. zero velocity; the command is zero for 60
+frames (1 s). The true answer is no motion: the simulator's settled layers move < 1 mm/s
+(gran_sim's settled-layer validation). The learned model creeps: 6.78 mm (example1) and
+2.58 mm (example2) over the second (README, "What the model gets wrong"). The bound of the
+passing test, 10 mm, sits above that so that the test fails on a model that drifts worse
+(a broken normalisation or a model trained on other data), and the strict xfail keeps the
+physical answer in view: it passes, and so fails as xfail, once a model holds the sand
+within 1 mm.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "models" / "reference"
+PRESETS = ("example1", "example2")
+
+
+def _creep_mm(name: str) -> float:
+    """RMS particle displacement [mm] of the model's cloud after 60 zero commands from rest."""
+    import torch
+
+    from gran_ddp.granular_system import GranularSystem
+    from gran_ddp.planner import initial_state
+    from gran_ddp.targets import Target, load_target
+    from gran_model.model_io import load_model
+
+    torch.set_num_threads(1)
+    model = load_model(REFERENCE)
+    system = GranularSystem(model)
+    t = load_target(name)
+    C1 = model.history + 1
+    box = np.asarray(t.meta["final_box"], dtype=np.float64)
+    rest = Target(name=f"{name}_at_rest", positions=t.positions,
+                  initial_positions=np.repeat(t.positions[None], C1, axis=0),
+                  initial_box=np.tile(box, (C1, 1)), box_width=t.box_width)
+    x0 = initial_state(model, rest)
+    X = system.fast.rollout(x0[None], np.zeros((1, 60, 1)))
+    X = np.asarray(X.detach().cpu().numpy(), dtype=np.float64)[0]
+    L = system.layout
+    first = model.pca.reconstruct(L.unstack(X[0])[0][-1])
+    last = model.pca.reconstruct(L.unstack(X[-1])[0][-1])
+    return 1e3 * float(np.sqrt(np.mean(np.sum((last - first) ** 2, axis=-1))))
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_reference_model_keeps_resting_sand_within_10_mm_per_second(name):
+    creep = _creep_mm(name)
+    assert np.isfinite(creep) and creep < 10.0, (
+        f"{name}: the reference model moves resting sand by {creep:.2f} mm in 1 s of zero "
+        "command (committed model: 6.78 / 2.58 mm; bound 10 mm)")
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the reference model creeps 2.6-6.8 mm "
+                   "per second at rest (README, 'What the model gets wrong')")
+@pytest.mark.parametrize("name", PRESETS)
+def test_reference_model_keeps_resting_sand_at_rest(name):
+    creep = _creep_mm(name)
+    assert creep < 1.0, f"{name}: {creep:.2f} mm in 1 s at rest (physical answer: < 1 mm)"
