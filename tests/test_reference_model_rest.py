@@ -13,6 +13,7 @@ within 1 mm.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -23,18 +24,26 @@ REFERENCE = ROOT / "models" / "reference"
 PRESETS = ("example1", "example2")
 
 
-def _creep_mm(name: str) -> float:
-    """RMS particle displacement [mm] of the model's cloud after 60 zero commands from rest."""
+@functools.lru_cache(maxsize=1)
+def _reference():
+    """(model, GranularSystem) of the committed reference, loaded once for all cases."""
     import torch
 
     from gran_ddp.granular_system import GranularSystem
-    from gran_ddp.planner import initial_state
-    from gran_ddp.targets import Target, load_target
     from gran_model.model_io import load_model
 
     torch.set_num_threads(1)
     model = load_model(REFERENCE)
-    system = GranularSystem(model)
+    return model, GranularSystem(model)
+
+
+@functools.cache
+def _creep_mm(name: str) -> float:
+    """RMS particle displacement [mm] of the model's cloud after 60 zero commands from rest."""
+    from gran_ddp.planner import initial_state
+    from gran_ddp.targets import Target, load_target
+
+    model, system = _reference()
     t = load_target(name)
     C1 = model.history + 1
     box = np.asarray(t.meta["final_box"], dtype=np.float64)

@@ -22,22 +22,22 @@ Lengths in m.  The output document ``{"format": FORMAT, "model": id, "targets": 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gran_ddp.granular_system import GranularSystem
 from gran_ddp.planner import initial_state
-from gran_ddp.targets import Target, TargetError
+from gran_ddp.targets import Target, TargetError, episode_accels, recorded_config
 
 FORMAT = "gran_ddp.own_motion/1"
 
 __all__ = ["FORMAT", "own_motion_error", "own_motion_errors", "own_motion_trajectory"]
 
 
-def _rmse(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+def _rmse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """RMS particle distance of clouds [..., P, 2] -> [...] (m)."""
+    return np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1), axis=-1))
 
 
 def _model_rollout(model: Any, target: Target, system: GranularSystem) -> np.ndarray:
@@ -61,29 +61,19 @@ def own_motion_trajectory(model: Any, target: Target, system: GranularSystem | N
     (m), the model's reconstructed cloud vs the simulator's re-simulation of the target's own
     motion (its recorded config and seed), and that frame's PCA reconstruction floor; and
     "accel" [N] (m/s^2). Raises TargetError when the target records no motion or config."""
-    from gran_sim.config import ConfigError, SimConfig
     from gran_sim.episodes import run_episodes
 
     system = GranularSystem(model) if system is None else system
     X = _model_rollout(model, target, system)
-    cfg_dict = target.meta.get("config")
-    if not isinstance(cfg_dict, dict):
-        raise TargetError(f"target {target.name!r} records no simulator config: it cannot be "
-                          "re-simulated")
-    try:
-        cfg = SimConfig.from_dict(cfg_dict)
-    except ConfigError as err:
-        raise TargetError(f"target {target.name!r}: recorded config refused: {err}") from err
+    cfg = recorded_config(target)
     C1 = int(cfg.settle_frames)
     U = np.asarray(target.reference_accels, dtype=np.float64).reshape(-1)
-    acc = np.concatenate([np.zeros(C1 - 1), U])[None]
-    ep = run_episodes(cfg, acc, [int(target.meta.get("seed", 0))],
+    ep = run_episodes(cfg, episode_accels(U, C1)[None], [int(target.meta.get("seed", 0))],
                       widths=[float(target.box_width or cfg.scene.box_width)], batch_size=1)[0]
     sim = np.asarray(ep.positions[C1 - 1:C1 + len(U)], dtype=np.float64)  # [N + 1, P, 2]
     pred = model.pca.reconstruct(np.stack([system.layout.unstack(x)[0][-1] for x in X]))
     floor = model.pca.reconstruct(model.pca.project(sim))
-    rms = lambda a, b: np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1), axis=-1))  # noqa: E731
-    return {"model_vs_sim": rms(pred, sim), "floor": rms(floor, sim), "accel": U}
+    return {"model_vs_sim": _rmse(pred, sim), "floor": _rmse(floor, sim), "accel": U}
 
 
 def own_motion_error(model: Any, target: Target, system: GranularSystem | None = None,
@@ -96,18 +86,16 @@ def own_motion_error(model: Any, target: Target, system: GranularSystem | None =
     layout = system.layout
     predicted = model.pca.reconstruct(layout.unstack(X[-1])[0][-1])   # [P, 2]
     floor = model.pca.reconstruct(model.pca.project(target.positions))
-    return {"model_vs_target": _rmse(predicted, target.positions),
-            "model_vs_floor": _rmse(predicted, floor), "steps": int(X.shape[0] - 1)}
+    return {"model_vs_target": float(_rmse(predicted, target.positions)),
+            "model_vs_floor": float(_rmse(predicted, floor)), "steps": int(X.shape[0] - 1)}
 
 
-def own_motion_errors(model: Any, files: Sequence[str | Path]) -> dict[str, Any]:
-    """The document of the module docstring for the target files ``files``."""
-    from gran_ddp.targets import load_target
-
-    system = GranularSystem(model)
+def own_motion_errors(model: Any, targets: Sequence[Target],
+                      system: GranularSystem | None = None) -> dict[str, Any]:
+    """The document of the module docstring for ``targets``."""
+    system = GranularSystem(model) if system is None else system
     out: dict[str, Any] = {}
-    for f in files:
-        target = load_target(f)
+    for target in targets:
         row = own_motion_error(model, target, system)
         row["split"] = target.meta.get("split")
         out[target.name] = row

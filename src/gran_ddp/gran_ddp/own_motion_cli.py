@@ -29,8 +29,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import numpy as np
 
-    from gran_ddp.own_motion import own_motion_errors
-    from gran_ddp.targets import TargetError, expand_target_items
+    from gran_ddp.granular_system import GranularSystem
+    from gran_ddp.own_motion import own_motion_errors, own_motion_trajectory
+    from gran_ddp.targets import TargetError, expand_target_items, load_target
     from gran_model.model_io import ModelLoadError, load_model
 
     try:
@@ -38,7 +39,9 @@ def main(argv: list[str] | None = None) -> int:
         files = expand_target_items(args.targets, presets=False, suite_split="eval")
         if not files:
             raise TargetError(f"no target files in {args.targets}")
-        doc = own_motion_errors(model, files)
+        targets = [load_target(f) for f in files]
+        system = GranularSystem(model)
+        doc = own_motion_errors(model, targets, system)
     except (ModelLoadError, TargetError, OSError) as err:
         print(f"own_motion: {err}", file=sys.stderr)
         return 2
@@ -47,12 +50,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:20s} model vs target {1e3 * r['model_vs_target']:7.2f} mm   "
               f"vs floor {1e3 * r['model_vs_floor']:7.2f} mm")
     if args.trajectory > 0:
-        from gran_ddp.own_motion import own_motion_trajectory
-        from gran_ddp.targets import load_target
-        for f in files:
-            t = load_target(f)
+        for t in targets:
             try:
-                tr = own_motion_trajectory(model, t)
+                tr = own_motion_trajectory(model, t, system)
             except TargetError as err:
                 print(f"own_motion: {err}", file=sys.stderr)
                 return 2

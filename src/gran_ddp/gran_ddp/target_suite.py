@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gran_ddp.targets import PRESETS, Target, TargetError, preset_motion
+from gran_ddp.targets import PRESETS, Target, TargetError, episode_accels, preset_motion
 
 __all__ = [
     "EVAL_SUITE",
@@ -287,7 +287,7 @@ def simulate_targets(cfg: object, specs: Sequence[MotionSpec], batch_size: int =
     C1 = int(cfg.settle_frames)
     motions = [s.accels(steps, dt) for s in specs]
     checks = [check_motion(s, a, dt, min_rest) for s, a in zip(specs, motions)]
-    full = np.stack([np.concatenate([np.zeros(C1 - 1), a]) for a in motions])
+    full = np.stack([episode_accels(a, C1) for a in motions])
     eps = run_episodes(cfg, full, [s.seed for s in specs], widths=[s.width for s in specs],
                        batch_size=batch_size, progress=progress)
     version = simulator_version()

@@ -184,6 +184,29 @@ def preset_motion(name: str, steps: int, dt: float) -> np.ndarray:
     return acc
 
 
+def episode_accels(accels: np.ndarray, settle_frames: int) -> np.ndarray:
+    """Commands [settle_frames - 1 + N] [m/s^2] of a target's episode: zero over the
+    settling steps, then the controlled steps ``accels`` [N] (the layout every target's
+    simulation uses: make_target, the suite, the baselines, gran_ddp.own_motion)."""
+    return np.concatenate([np.zeros(int(settle_frames) - 1),
+                           np.asarray(accels, dtype=np.float64).reshape(-1)])
+
+
+def recorded_config(target: Target) -> object:
+    """The gran_sim SimConfig the target file records (``meta.config``); TargetError when it
+    records none or the simulator refuses it (gran_sim imported lazily)."""
+    from gran_sim.config import ConfigError, SimConfig
+
+    cfg = target.meta.get("config")
+    if not isinstance(cfg, dict):
+        raise TargetError(f"target {target.name!r} records no simulator config (meta.config)"
+                          ": it cannot be re-simulated")
+    try:
+        return SimConfig.from_dict(cfg)
+    except ConfigError as err:
+        raise TargetError(f"target {target.name!r}: recorded config refused: {err}") from err
+
+
 def make_target(name: str, accels: np.ndarray, cfg: object, seed: int = 0,
                 width: float | None = None, description: str = "") -> Target:
     """Simulate one episode with `accels` (controlled steps) and return its final frame as a
@@ -191,7 +214,7 @@ def make_target(name: str, accels: np.ndarray, cfg: object, seed: int = 0,
     from gran_ddp.target_suite import simulator_version
     from gran_sim.episodes import run_episodes
     C1 = cfg.settle_frames
-    full = np.concatenate([np.zeros(C1 - 1), np.asarray(accels, dtype=np.float64)])
+    full = episode_accels(accels, C1)
     w = cfg.scene.box_width if width is None else width
     ep = run_episodes(cfg, full[None], [seed], widths=[w], batch_size=1)[0]
     return Target(name=name, positions=ep.positions[-1], initial_positions=ep.positions[:C1],

@@ -52,21 +52,19 @@ def pair(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
 
 def target_config(target: Any) -> Any:
     """The SimConfig the target file records (``meta.config``); BaselineError without one."""
-    from gran_sim.config import ConfigError, SimConfig
+    from gran_ddp.targets import TargetError, recorded_config
 
-    cfg = target.meta.get("config")
-    if not isinstance(cfg, dict):
-        raise BaselineError(f"target {target.name!r} records no simulator config (meta.config)"
-                            ": it cannot be re-simulated")
     try:
-        return SimConfig.from_dict(cfg)
-    except ConfigError as err:
-        raise BaselineError(f"target {target.name!r}: recorded config refused: {err}") from err
+        return recorded_config(target)
+    except TargetError as err:
+        raise BaselineError(str(err)) from err
 
 
 def episode_commands(target: Any, cfg: Any, zero: bool) -> np.ndarray:
     """Commands [settle_frames - 1 + controlled_steps] [m/s^2] of the target's episode: zero
     over the settling steps, then the recorded motion (or zeros when ``zero``)."""
+    from gran_ddp.targets import episode_accels
+
     C1 = int(cfg.settle_frames)
     ref = target.reference_accels
     if ref is None:
@@ -75,7 +73,7 @@ def episode_commands(target: Any, cfg: Any, zero: bool) -> np.ndarray:
     if ref.size != cfg.controlled_steps:
         raise BaselineError(f"target {target.name!r}: {ref.size} recorded commands, its config "
                             f"has controlled_steps = {cfg.controlled_steps}")
-    return np.concatenate([np.zeros(C1 - 1), np.zeros_like(ref) if zero else ref])
+    return episode_accels(np.zeros_like(ref) if zero else ref, C1)
 
 
 def simulate_baselines(targets: Sequence[Any], batch_size: int = 8,
