@@ -85,6 +85,17 @@ def table(model: dict, ddp: dict) -> str:
             f"{model['sim_batched_per_episode_s']:.3g} s batched, {model['sim_episode_s']:.3g} "
             f"s single) | {model.get('batched_speedup_vs_sim_batched', 0):.0f}x | {best:.0f}x "
             f"| - | >= 1000x | {'met' if best >= 1000 else '**not met**'} |")
+        if "step_mflop" in model and model.get("gemm_gflops_peak"):
+            # FLOPs scale with the batch: an episode costs H steps of the batch-1 count
+            H = int(model.get("horizon", 90))
+            floor = H * model["step_mflop"] * 1e6 / (model["gemm_gflops_peak"] * 1e9)
+            most = model["sim_batched_per_episode_s"] / floor
+            lines.append(
+                f"| arithmetic floor of a rollout episode ({H} steps x "
+                f"{model['step_mflop']:.1f} MFLOP at {model['gemm_gflops_peak']:.0f} GFLOP/s) "
+                f"and the largest speedup it allows | - | {1e3 * floor:.3g} ms; {most:.0f}x "
+                f"| - | >= 1000x | "
+                f"{'reachable' if most >= 1000 else '**target below the floor**'} |")
     cost_ok = ddp.get("plan_cost_new", 1e99) <= ddp.get("plan_cost_baseline", 0)
     lines += [
         _row(f"plan, 90 steps, {ddp.get('max_iterations')} iterations [s]",

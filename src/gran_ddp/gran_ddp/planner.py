@@ -48,6 +48,13 @@ class PlannerConfig:
     # along its plan and it can leave the trust region that R = 0.1 keeps for open loop and
     # feedback. Chosen on the tuning targets only (`ros2 run gran_ddp tune`, results/tuning).
     mpc_control_weight: float | None = 0.03
+    # R of the last MPC re-plan (remaining horizon 1) [s^4/m^2]; between the first plan
+    # (horizon N) and the last, R moves geometrically with the remaining horizon h:
+    # R(h) = R_N (R_1 / R_N)^((N - h) / (N - 1)). A shorter remaining horizon carries less
+    # accumulated model error, so the trust region that R keeps can widen toward the end.
+    # None: R constant. Plans at the full horizon (open loop, feedback, MPC's first plan)
+    # are unaffected. See control_weight_at.
+    control_final: float | None = None
     # Scale of the feedback term K (X - X_bar) in the feedback and mpc modes (1: the plan's
     # LQR gains; 0: open loop). The gains are exact for the model, so against the plant a
     # smaller scale trades disturbance rejection for less amplified model error.
@@ -88,6 +95,10 @@ class PlannerConfig:
                 np.isfinite(self.mpc_control_weight) and self.mpc_control_weight >= 0):
             raise ValueError(f"mpc_control_weight = {self.mpc_control_weight} must be finite "
                              "and >= 0 s^4/m^2, or None")
+        if self.control_final is not None and not (np.isfinite(self.control_final)
+                                                   and self.control_final > 0):
+            raise ValueError(f"control_final = {self.control_final} must be finite and > 0 "
+                             "s^4/m^2, or None (constant R)")
         if not (np.isfinite(self.feedback_gain) and self.feedback_gain >= 0):
             raise ValueError(f"feedback_gain = {self.feedback_gain} must be finite and >= 0")
         if self.max_feedback is not None and not (np.isfinite(self.max_feedback)
@@ -128,6 +139,22 @@ def goal_state(model: object, target: Target, x0: np.ndarray) -> np.ndarray:
     return L.stack(np.broadcast_to(z, (L.num_frames,) + z.shape), box)
 
 
+def control_weight_at(cfg: PlannerConfig, horizon: int) -> float:
+    """R [s^4/m^2] of a plan over the remaining ``horizon`` steps: ``cfg.weights.control``
+    at the full horizon (and whenever ``cfg.control_final`` is None), ``control_final`` at
+    horizon 1, geometric in between (see PlannerConfig.control_final)."""
+    r0 = cfg.weights.control
+    if cfg.control_final is None or cfg.horizon <= 1 or r0 <= 0:
+        return r0
+    frac = min(max((cfg.horizon - int(horizon)) / (cfg.horizon - 1), 0.0), 1.0)
+    return float(r0 * (cfg.control_final / r0) ** frac)
+
+
+def _weights_at(cfg: PlannerConfig, horizon: int) -> CostWeights:
+    r = control_weight_at(cfg, horizon)
+    return cfg.weights if r == cfg.weights.control else replace(cfg.weights, control=r)
+
+
 def task_constraints(system: GranularSystem, cfg: PlannerConfig) -> TaskConstraints:
     """The hard constraints of the task (:func:`plan` and the MPC re-plans): |v_N| <=
     terminal_speed and the box inside the workspace at every step, each bound tightened by
@@ -159,7 +186,7 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
     X_goal = goal_state(model, target, x0)
     N = cfg.horizon if U0 is None else len(U0)
     U0 = np.zeros((N, 1)) if U0 is None else np.asarray(U0, dtype=np.float64).reshape(N, 1)
-    cost, w_change = build_cost(system.layout, cfg.weights, X_goal, system.dt, x0=x0)
+    cost, w_change = build_cost(system.layout, _weights_at(cfg, N), X_goal, system.dt, x0=x0)
     opts = ILQROptions(max_iterations=cfg.max_iterations if max_iterations is None
                        else max_iterations, rel_cost_tol=cfg.rel_cost_tol,
                        u_lower=-cfg.u_max, u_upper=cfg.u_max, control_change_weight=w_change,
@@ -206,12 +233,15 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
     cache: dict[str, tuple] = {}
 
     def factory(x0: np.ndarray, horizon: int, shift: int):  # noqa: ANN202
-        if reusable and "base" in cache:
-            cost, w_change = cache["base"]
+        wh = _weights_at(cfg, horizon)
+        key = ("base", wh.control)
+        if reusable and key in cache:
+            cost, w_change = cache[key]
         else:
             X_goal = goal_state(model, target, x0)
-            cost, w_change = build_cost(system.layout, w, X_goal, system.dt, x0=x0)
-            cache["base"] = (cost, w_change)
+            cost, w_change = build_cost(system.layout, wh, X_goal, system.dt, x0=x0)
+            cache.clear()
+            cache[key] = (cost, w_change)
         if constraints is not None:
             stage, terminal = al_ilqr.shift_multipliers(warm, shift, horizon)
             cost = al_ilqr.AugmentedCost(cost, constraints, stage, terminal,

@@ -30,9 +30,9 @@ __all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
-    "mpc_control_weight", "feedback_gain", "max_feedback", "rti_pipeline")
+    "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "rti_pipeline")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
-PLANNER_NAMES = ("mpc_control_weight", "feedback_gain", "max_feedback")
+PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback")
 # ClosedLoopController options (0 / 1 for a flag)
 CONTROLLER_NAMES = ("rti_pipeline",)
 

@@ -161,3 +161,23 @@ def test_mode_configs_and_sweep_settings():
     gain = setting_config({"feedback_gain": 0.5, "control": 0.05})
     assert gain.feedback_gain == 0.5 and gain.weights.control == 0.05
     assert PlannerConfig().feedback_gain == 1.0
+
+
+def test_control_weight_schedule_over_the_remaining_horizon():
+    """control_final: R(h) = R_N (R_1 / R_N)^((N - h) / (N - 1)), exact at both ends and
+    geometric between; full-horizon plans (open loop, feedback, MPC's first) keep R_N."""
+    from gran_ddp.planner import PlannerConfig, config_for_mode, control_weight_at
+    from gran_ddp.tuning import setting_config
+
+    cfg = config_for_mode(PlannerConfig(horizon=91, control_final=0.003), "mpc")
+    r0 = cfg.weights.control
+    assert r0 == PlannerConfig().mpc_control_weight
+    assert control_weight_at(cfg, 91) == r0
+    assert control_weight_at(cfg, 1) == pytest.approx(0.003, rel=1e-12)
+    assert control_weight_at(cfg, 46) == pytest.approx(np.sqrt(r0 * 0.003), rel=1e-12)
+    assert control_weight_at(cfg, 500) == r0 and control_weight_at(cfg, 0) == pytest.approx(
+        0.003, rel=1e-12)  # clipped to the ends
+    assert control_weight_at(PlannerConfig(), 5) == PlannerConfig().weights.control
+    with pytest.raises(ValueError, match="control_final = 0.0 must be finite and > 0"):
+        PlannerConfig(control_final=0.0)
+    assert setting_config({"control_final": 0.01}).control_final == 0.01
