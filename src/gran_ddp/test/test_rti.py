@@ -196,3 +196,25 @@ def test_controller_passes_max_feedback_to_its_executor(setup):
     ctrl.set_mode("feedback")
     ctrl.install(setup[3], start_step=5, target=setup[1])
     assert ctrl.executor.max_feedback == 1.5
+
+
+def test_mpc_cost_factory_follows_the_control_weight_schedule(setup):
+    """With control_final the re-plan over h remaining steps has R(h) (planner.control_weight_at);
+    without it R stays the first plan's at every horizon (the base cost is reused)."""
+    from dataclasses import replace
+
+    from gran_ddp.planner import control_weight_at
+
+    model, target, cfg, res, _ = setup
+    x0 = res.X[0]
+    sched = replace(cfg, control_final=1e-3)
+    factory = mpc_cost_factory(model, target, sched, res)
+    for h in (cfg.horizon, 8, 1):
+        cost, _ = factory(x0, h, cfg.horizon - h)
+        R = getattr(cost, "base", cost).R  # the AugmentedCost wraps the task cost
+        np.testing.assert_allclose(R, [[control_weight_at(sched, h)]], rtol=1e-12)
+    assert control_weight_at(sched, 1) == pytest.approx(1e-3)
+    const = mpc_cost_factory(model, target, cfg, res)
+    Rs = {float(getattr(c, "base", c).R[0, 0]) for c, _ in
+          (const(x0, h, cfg.horizon - h) for h in (cfg.horizon, 8, 1))}
+    assert Rs == {cfg.weights.control}
