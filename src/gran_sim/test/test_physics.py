@@ -123,7 +123,7 @@ def test_column_collapse_convergence(material, a):
         f"change {r2 / r1 - 1:+.1%}")
 
 
-FLIP = {"solver": {"flip_ratio": 0.98}}  # the APIC/FLIP blend of the convergence tests
+FLIP = {"solver": {"flip_ratio": 0.99}}  # the APIC/FLIP blend of the convergence tests
 
 
 @pytest.mark.parametrize("material", ["ngf", "dp"])
@@ -133,31 +133,29 @@ def test_flip_runout_independent_of_substep(material):
     layer, once per substep, so at a fixed cell the runout falls with the substep count
     (DP, a = 1, L0/dx = 20: r = 1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps; unchanged
     on a frictionless floor, 3.0556 / 3.0554; bench/floor_friction.py). With
-    solver.flip_ratio = 0.98 twice the substeps change r by <= 2 % (measured 2.0207 ->
-    2.0347 DP, 1.4315 -> 1.4265 NGF); APIC: -7.8 % (DP)."""
+    solver.flip_ratio = 0.99 twice the substeps change r by <= 2 % (measured 1.4306 ->
+    1.4345 NGF, 2.0334 -> 2.0296 DP at 367 / 734 substeps; at 0.98 1.4315 -> 1.4265 NGF,
+    2.0207 -> 2.0347 DP); APIC: -7.8 % (DP)."""
     auto = column_collapse(material, 1.0, 0.10, 20, overrides=FLIP)
     twice = column_collapse(material, 1.0, 0.10, 20, overrides={
         "solver": {**FLIP["solver"], "substeps": 2 * auto.substeps}})
     assert abs(twice.r / auto.r - 1.0) <= 0.02, (
-        f"{material} a=1 flip_ratio=0.98: r = {auto.r:.4f} at {auto.substeps} substeps, "
+        f"{material} a=1 flip_ratio=0.99: r = {auto.r:.4f} at {auto.substeps} substeps, "
         f"{twice.r:.4f} at {twice.substeps} ({twice.r / auto.r - 1:+.1%})")
 
 
-FLIP_UNCONVERGED = {("ngf", 2.0): "r 3.1615 -> 2.9746 (-5.9 %) from L0/dx = 20 to 40"}
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("material,a", [
-    pytest.param(m, a, marks=pytest.mark.xfail(strict=True, reason=FLIP_UNCONVERGED[m, a]))
-    if (m, a) in FLIP_UNCONVERGED else (m, a) for m in ("ngf", "dp") for a in (1.0, 2.0)])
+@pytest.mark.parametrize("material,a", [(m, a) for m in ("ngf", "dp") for a in (1.0, 2.0)])
 def test_column_collapse_convergence_flip(material, a):
-    """With solver.flip_ratio = 0.98 the runout changes by <= 5 % from L0/dx = 20 to 40
-    (measured a = 1: NGF 1.4315 -> 1.4865 (+3.8 %), DP 2.0207 -> 2.0807 (+3.0 %);
-    a = 2: DP 4.3409 -> 4.2711 (-1.6 %); NGF 3.1615 -> 2.9746 (-5.9 %): strict xfail)."""
+    """With solver.flip_ratio = 0.99 the runout changes by <= 5 % from L0/dx = 20 to 40
+    (measured, `python bench/flip_convergence.py 0.99`: a = 1: NGF 1.4306 -> 1.4460
+    (+1.1 %), DP 2.0334 -> 2.0889 (+2.7 %); a = 2: NGF 3.1060 -> 2.9994 (-3.4 %), DP
+    4.3348 -> 4.2066 (-3.0 %)). At 0.98 NGF a = 2 changed by -5.9 % (3.1615 -> 2.9746),
+    at 0.95 / 0.90 by -6.3 / -7.4 %."""
     r1 = column_collapse(material, a, 0.10, 20, overrides=FLIP).r
     r2 = column_collapse(material, a, 0.10, 40, overrides=FLIP).r
     assert abs(r2 / r1 - 1.0) <= 0.05, (
-        f"{material} a={a} flip_ratio=0.98: r(L0/20) = {r1:.3f}, r(L0/40) = {r2:.3f}, "
+        f"{material} a={a} flip_ratio=0.99: r(L0/20) = {r1:.3f}, r(L0/40) = {r2:.3f}, "
         f"change {r2 / r1 - 1:+.1%}")
 
 
