@@ -100,6 +100,45 @@ def _plan(system, cost, x0, N, opts) -> tuple[float, object]:
     return time.perf_counter() - t0, res
 
 
+class _ModelWork:
+    """Counts the model work of the calls made on ``system`` while active (a context
+    manager wrapping its instance methods): ``steps`` = transitions evaluated (rollouts,
+    line-search trajectories x their steps, single steps), ``jacobian_steps`` = steps whose
+    Jacobians were evaluated. Nested calls (a rollout stepping with ``f``) count once."""
+
+    def __init__(self, system: GranularSystem) -> None:
+        self.system, self.steps, self.jacobian_steps, self._depth = system, 0, 0, 0
+
+    def _wrap(self, name: str, count) -> None:  # noqa: ANN001 - count(*args) -> (steps, jac)
+        fn = getattr(self.system, name)
+
+        def wrapped(*args, **kw):  # noqa: ANN002, ANN003, ANN202
+            if self._depth == 0:
+                steps, jac = count(*args)
+                self.steps += steps
+                self.jacobian_steps += jac
+            self._depth += 1
+            try:
+                return fn(*args, **kw)
+            finally:
+                self._depth -= 1
+
+        setattr(self.system, name, wrapped)
+
+    def __enter__(self) -> _ModelWork:
+        self._wrap("rollout_policy", lambda Xb, Ub, k, K, alphas, *a: (
+            len(np.atleast_1d(alphas)) * np.asarray(Ub).shape[0], 0))
+        self._wrap("rollout", lambda x0, U, *a: (np.asarray(U).shape[0], 0))
+        self._wrap("f_batch", lambda X, U, *a: (np.asarray(X).shape[0], 0))
+        self._wrap("f", lambda x, u, *a: (1, 0))
+        self._wrap("jacobians", lambda X, U, *a: (0, np.asarray(X).shape[0]))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for name in ("rollout_policy", "rollout", "f_batch", "f", "jacobians"):
+            self.system.__dict__.pop(name, None)
+
+
 def _mpc_baseline(system, cost, plan, x0, args, w_change, steps: int, rng) -> list[float]:
     """Former MPC re-plan: warm start + shifted Jacobians + 1 iteration, each step."""
     times, res = [], plan
@@ -280,8 +319,12 @@ def main(argv: list[str] | None = None) -> dict:
                 "new": (fast, opts_new)}
     plans = {}
     for name, (system, opts) in variants.items():
-        dt, res = _plan(system, cost, x0, N, opts)
+        with _ModelWork(system) as work:
+            dt, res = _plan(system, cost, x0, N, opts)
         plans[name] = res
+        # model work of the plan (bench_table turns it into the plan's arithmetic floor)
+        out[f"plan_model_steps_{name}"] = work.steps
+        out[f"plan_jacobian_steps_{name}"] = work.jacobian_steps
         out[f"plan_s_{name}"] = dt
         out[f"plan_cost_{name}"] = float(res.cost)
         out[f"plan_jacobian_evaluations_{name}"] = res.jacobian_evaluations

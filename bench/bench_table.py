@@ -37,6 +37,23 @@ def _row(what: str, old: float | None, new: float | None, target: str, ok: bool 
             f"{_fmt(ratio, 'x') if ratio else '-'} | {target} | {status} |")
 
 
+
+def _plan_floor_rows(model: dict, ddp: dict) -> list[str]:
+    """The arithmetic floor of the new plan: the model work bench_ddp counted (transitions
+    and step-Jacobians) at the measured GEMM peak (bench_model's per-step FLOP counts); the
+    backward passes and costs are not counted, so it is a lower bound."""
+    need = ("step_mflop", "jacobians_gflop", "gemm_gflops_peak")
+    if not all(k in model for k in need) or "plan_model_steps_new" not in ddp:
+        return []
+    H = int(model.get("horizon", 90))
+    peak = model["gemm_gflops_peak"] * 1e9
+    steps, jac = ddp["plan_model_steps_new"], ddp["plan_jacobian_steps_new"]
+    floor = (steps * model["step_mflop"] * 1e6 + jac * model["jacobians_gflop"] * 1e9 / H) / peak
+    verdict = "reachable" if floor <= 1.0 else "**target below the floor**"
+    return [f"| arithmetic floor of the new plan ({steps} transitions, {jac} step-Jacobians "
+            f"at {model['gemm_gflops_peak']:.0f} GFLOP/s; backward passes not counted) | - | "
+            f"{floor:.3g} s | - | <= 1 s | {verdict} ({1.0 / floor:.2f}x headroom) |"]
+
 def table(model: dict, ddp: dict) -> str:
     """The markdown table (see module docstring)."""
     gpu = model.get("gpu") or ddp.get("gpu")
@@ -101,6 +118,7 @@ def table(model: dict, ddp: dict) -> str:
         _row(f"plan, 90 steps, {ddp.get('max_iterations')} iterations [s]",
              ddp.get("plan_s_baseline"), ddp.get("plan_s_new"), "<= 1 s",
              ddp.get("plan_s_new", 1e9) <= 1.0),
+        *_plan_floor_rows(model, ddp),
         f"| plan: final cost (from {ddp.get('plan_cost_initial', 0):.4g}); Jacobian "
         f"evaluations | {ddp.get('plan_cost_baseline', 0):.4g}; "
         f"{ddp.get('plan_jacobian_evaluations_baseline')} | {ddp.get('plan_cost_new', 0):.4g}; "
