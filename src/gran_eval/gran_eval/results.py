@@ -245,10 +245,15 @@ def criteria(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
         sb.get("worst_A_D_mm") is not None and sb.get("succeeded") == len(ev)
         and sb["worst_A_D_mm"] <= WORST_AD_MM, fmt(sb.get("worst_A_D_mm")))
     ratios = [t["best"]["ratio"] for t in ev]
+    # targets where the bound lies below the PCA floor A-B: no controller reaches it in
+    # this subspace (A-D >= A-B up to the reconstruction's own error)
+    floored = [t["name"] for t in ev if t.get("A_B_mm") is not None and t["do_nothing_mm"]
+               and RATIO_EVERY * t["do_nothing_mm"] < t["A_B_mm"]]
     add(f"A-D <= {RATIO_EVERY:g} x do nothing on every target (best mode)",
         bool(ev) and all(r is not None and r <= RATIO_EVERY for r in ratios),
         "worst " + fmt(max((r for r in ratios if r is not None), default=None), "", 3)
-        + f", {sum(r is None for r in ratios)} missing")
+        + f", {sum(r is None for r in ratios)} missing; bound below the A-B floor on "
+        + (f"{len(floored)} ({', '.join(floored)})" if floored else "none"))
     add(f"median A-D / do nothing <= {RATIO_MEDIAN:g} (best mode)",
         sb.get("median_ratio") is not None and sb["median_ratio"] <= RATIO_MEDIAN,
         fmt(sb.get("median_ratio"), "", 3))

@@ -79,8 +79,14 @@ def test_each_criterion_fails_where_it_should():
     assert not c["worst A-D <= 6 mm in the best mode"]
     assert c["median A-D <= 3 mm in the best mode"]
     dn = dict(DN, t2=0.008)  # 2.5 mm / 8 mm = 0.31 > 0.25
-    c = crit(build_results(make_suite(), make_baselines(dn)))
-    assert not c["A-D <= 0.25 x do nothing on every target"]
+    doc = build_results(make_suite(), make_baselines(dn))
+    assert not crit(doc)["A-D <= 0.25 x do nothing on every target"]
+    every = next(x for x in doc["criteria"] if x["name"].startswith("A-D <= 0.25"))
+    assert every["value"].endswith("bound below the A-B floor on none")  # 2 mm floor
+    dn = dict(DN, t2=0.006)  # 0.25 x 6 mm = 1.5 mm < the 2 mm floor: unreachable
+    every = next(x for x in build_results(make_suite(), make_baselines(dn))["criteria"]
+                 if x["name"].startswith("A-D <= 0.25"))
+    assert every["value"].endswith("bound below the A-B floor on 1 (t2)"), every["value"]
     ad = copy.deepcopy(AD)
     ad["t1"]["feedback"] = 0.0041  # worse than open loop on 1 of 3 targets
     c = crit(build_results(make_suite(ad), make_baselines()))
