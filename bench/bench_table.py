@@ -37,22 +37,28 @@ def _row(what: str, old: float | None, new: float | None, target: str, ok: bool 
             f"{_fmt(ratio, 'x') if ratio else '-'} | {target} | {status} |")
 
 
+def _floor_s(model: dict, transitions: int, jacobian_steps: int = 0) -> float:
+    """Seconds that ``transitions`` model steps and ``jacobian_steps`` step-Jacobians take at
+    the measured GEMM peak (bench_model's floors: one batch-1 step, the Jacobians over its
+    horizon; FLOPs scale with the batch)."""
+    H = int(model.get("horizon", 90))
+    return (transitions * model["step_ms_floor"] * 1e-3
+            + jacobian_steps * model["jacobians_s_floor"] / H)
+
 
 def _plan_floor_rows(model: dict, ddp: dict) -> list[str]:
     """The arithmetic floor of the new plan: the model work bench_ddp counted (transitions
-    and step-Jacobians) at the measured GEMM peak (bench_model's per-step FLOP counts); the
-    backward passes and costs are not counted, so it is a lower bound."""
-    need = ("step_mflop", "jacobians_gflop", "gemm_gflops_peak")
-    if not all(k in model for k in need) or "plan_model_steps_new" not in ddp:
+    and step-Jacobians) at the measured GEMM peak; the backward passes and costs are not
+    counted, so it is a lower bound."""
+    if "jacobians_s_floor" not in model or "plan_model_steps_new" not in ddp:
         return []
-    H = int(model.get("horizon", 90))
-    peak = model["gemm_gflops_peak"] * 1e9
     steps, jac = ddp["plan_model_steps_new"], ddp["plan_jacobian_steps_new"]
-    floor = (steps * model["step_mflop"] * 1e6 + jac * model["jacobians_gflop"] * 1e9 / H) / peak
+    floor = _floor_s(model, steps, jac)
     verdict = "reachable" if floor <= 1.0 else "**target below the floor**"
     return [f"| arithmetic floor of the new plan ({steps} transitions, {jac} step-Jacobians "
             f"at {model['gemm_gflops_peak']:.0f} GFLOP/s; backward passes not counted) | - | "
             f"{floor:.3g} s | - | <= 1 s | {verdict} ({1.0 / floor:.2f}x headroom) |"]
+
 
 def table(model: dict, ddp: dict) -> str:
     """The markdown table (see module docstring)."""
@@ -102,10 +108,9 @@ def table(model: dict, ddp: dict) -> str:
             f"{model['sim_batched_per_episode_s']:.3g} s batched, {model['sim_episode_s']:.3g} "
             f"s single) | {model.get('batched_speedup_vs_sim_batched', 0):.0f}x | {best:.0f}x "
             f"| - | >= 1000x | {'met' if best >= 1000 else '**not met**'} |")
-        if "step_mflop" in model and model.get("gemm_gflops_peak"):
-            # FLOPs scale with the batch: an episode costs H steps of the batch-1 count
+        if "step_ms_floor" in model:
             H = int(model.get("horizon", 90))
-            floor = H * model["step_mflop"] * 1e6 / (model["gemm_gflops_peak"] * 1e9)
+            floor = _floor_s(model, H)  # one episode: H steps
             most = model["sim_batched_per_episode_s"] / floor
             lines.append(
                 f"| arithmetic floor of a rollout episode ({H} steps x "

@@ -230,7 +230,7 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
     # The task cost depends on x0 only through the box blocks of X_goal (zero weight) and
     # the default box_goal_x: without a box position term it is built once and reused.
     reusable = w.box_position_terminal == 0 or w.box_goal_x is not None
-    cache: dict[str, tuple] = {}
+    cache: dict[tuple[str, float], tuple] = {}  # one entry: the cost of the last R
 
     def factory(x0: np.ndarray, horizon: int, shift: int):  # noqa: ANN202
         wh = _weights_at(cfg, horizon)
