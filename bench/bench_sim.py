@@ -9,7 +9,8 @@ Both run in this one process on the same Taichi backend (CPU by default):
    default design.
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/bench_sim.py [--arch cpu]
-       [--batch 16] [--frames 96] [--quick]
+       [--batch 16] [--frames 96] [--quick] [--apic]   (--apic: each solver case also with
+       the pure APIC transfer, flip_ratio = 0, to show the cost of the default FLIP blend)
 """
 
 import argparse
@@ -130,6 +131,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--frames", type=int, default=96)
     ap.add_argument("--quick", action="store_true", help="shorter timing windows")
+    ap.add_argument("--apic", action="store_true",
+                    help="also time each case with the pure APIC transfer (flip_ratio = 0)")
     args = ap.parse_args()
     ensure_taichi(args.arch)
     win = 2.0 if args.quick else 5.0
@@ -142,6 +145,13 @@ def main() -> None:
             rate, sub = _rate_solver(cfg, win)
             print(f"n={n:5d} gran_sim {mat:3s} (batch 1, {sub} substeps/frame): "
                   f"{rate / 1e6:6.2f} M particle-substeps/s  ratio {rate / ref:5.2f}")
+            if args.apic:  # the same solver with the pure APIC transfer (flip_ratio = 0)
+                cfg0 = SimConfig.from_dict({"material": mat, "scene": {"n_particles": n},
+                                            "solver": {"flip_ratio": 0.0}})
+                rate0, _ = _rate_solver(cfg0, win)
+                print(f"n={n:5d} gran_sim {mat:3s} APIC (flip_ratio 0): "
+                      f"{rate0 / 1e6:6.2f} M particle-substeps/s  ratio {rate0 / ref:5.2f}  "
+                      f"(default / APIC {rate / rate0:4.2f})")
     cfg = SimConfig()
     sim = Simulator(cfg)
     sim.reset(0)

@@ -10,14 +10,15 @@ Runs (CPU, serial, one JSON line per case on stdout as it finishes, then a markd
    a = 1, slow).
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/validate_sim.py [--quick]
-       [--json out.json] [--flip-ratio 0.98]   (--quick: only the layer and the L0 = 0.10 m
-       collapses; --flip-ratio: solver.flip_ratio of every case)
+       [--json out.json] [--flip-ratio 0]   (--quick: only the layer and the L0 = 0.10 m
+       collapses; --flip-ratio: solver.flip_ratio of every case, default the simulator's)
 """
 
 import argparse
 import json
 import time
 
+from gran_sim.config import SimConfig
 from gran_sim.ti_backend import ensure_taichi
 from gran_sim.validation import collapse_band, column_collapse, settled_layer
 from gran_sim.version import simulator_version
@@ -30,13 +31,15 @@ def main() -> None:
     ap.add_argument("--fine", action="store_true", help="also L0/dx = 80 at a = 1")
     ap.add_argument("--json", default="", help="write all results to this JSON file")
     ap.add_argument("--materials", default="ngf,dp")
-    ap.add_argument("--flip-ratio", type=float, default=0.0,
-                    help="solver.flip_ratio of every case (0: APIC, the default)")
+    ap.add_argument("--flip-ratio", type=float, default=None,
+                    help="solver.flip_ratio of every case (default: the simulator's, 0.99; "
+                         "0: pure APIC)")
     args = ap.parse_args()
     ensure_taichi("cpu")
     mats = args.materials.split(",")
-    ov = {"solver": {"flip_ratio": args.flip_ratio}}
-    out: dict = {"sim_version": simulator_version(), "flip_ratio": args.flip_ratio,
+    ov = {} if args.flip_ratio is None else {"solver": {"flip_ratio": args.flip_ratio}}
+    flip = SimConfig.from_dict(ov).solver.flip_ratio
+    out: dict = {"sim_version": simulator_version(), "flip_ratio": flip,
                  "layer": [], "collapse": [],
                  "convergence": []}
 

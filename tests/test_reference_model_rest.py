@@ -4,8 +4,9 @@ rest stays at rest.
 The start is a target cloud of the presets (the simulator's sand after it settled, box at
 rest) repeated over the C+1 history frames, i.e. zero velocity; the command is zero for 60
 frames (1 s). The true answer is no motion: the simulator's settled layers move < 1 mm/s
-(gran_sim's settled-layer validation). The learned model creeps: 6.78 mm (example1) and
-2.58 mm (example2) over the second (README, "What the model gets wrong"). The bound of the
+(gran_sim's settled-layer validation). The learned model creeps: 2.62 mm (example1) and
+5.22 mm (example2) over the second (README, "What the model gets wrong"; the APIC-data
+model before it: 6.78 / 2.58 mm). The bound of the
 passing test, 10 mm, sits above that so that the test fails on a model that drifts worse
 (a broken normalisation or a model trained on other data), and the strict xfail keeps the
 physical answer in view: it passes, and so fails as xfail, once a model holds the sand
@@ -67,7 +68,7 @@ def test_reference_model_keeps_resting_sand_within_10_mm_per_second(name):
         "command (committed model: 6.78 / 2.58 mm; bound 10 mm)")
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the reference model creeps 2.6-6.8 mm "
+@pytest.mark.xfail(strict=True, reason="known defect: the reference model creeps 2.6-5.2 mm "
                    "per second at rest (README, 'What the model gets wrong')")
 @pytest.mark.parametrize("name", PRESETS)
 def test_reference_model_keeps_resting_sand_at_rest(name):

@@ -29,6 +29,7 @@ setup(
             "settle = gran_eval.settle:main",
             "target_baselines = gran_eval.target_baselines:main",
             "results = gran_eval.results:main",
+            "compare_results = gran_eval.results_compare:main",
         ],
     },
 )

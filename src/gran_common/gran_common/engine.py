@@ -8,7 +8,11 @@ again after a crash finds its finished outputs and a half-written output never l
 
 Engines:
 - "local" (default): `workers` == 1 runs the tasks in this process; more use a `spawn`
-  multiprocessing pool (Taichi and ROS runtimes must not be forked).
+  process pool (Taichi and ROS runtimes must not be forked). A task whose worker process
+  dies (a segfault in a native library, the OOM killer) is run again in a fresh pool, up
+  to `max_retries` times, as Ray does; an exception raised by `fn` is re-raised. (A
+  multiprocessing.Pool would wait forever for the lost task: a 420-episode dataset hung
+  at 404 when two Taichi workers segfaulted, 21 Dec 2026.)
 - "ray": Ray tasks. Without an address a private single-node Ray instance is started for
   this process only: `num_cpus` fixed, no dashboard, every socket on 127.0.0.1, a private
   temporary directory under /tmp (so concurrent runs never share a session) and random free
@@ -29,6 +33,8 @@ import shutil
 import socket
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 ENGINES = ("local", "ray")
@@ -68,25 +74,24 @@ class TaskEngine:
         self.close()
 
 
-def _call_indexed(arg: tuple[Callable[[Any], Any], int, Any]) -> tuple[int, Any]:
-    fn, index, item = arg
-    return index, fn(item)
-
-
 def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
     """fn(item): the one Ray remote function (fn may be any picklable callable)."""
     return fn(item)
 
 
 class LocalEngine(TaskEngine):
-    """In-process (workers == 1) or a `spawn` process pool of `workers` processes."""
+    """In-process (workers == 1) or a `spawn` process pool of `workers` processes; a task
+    whose worker died is retried up to `max_retries` times in a fresh pool."""
 
     name = "local"
 
-    def __init__(self, workers: int = 1) -> None:
+    def __init__(self, workers: int = 1, max_retries: int = 3) -> None:
         if int(workers) < 1:
             raise ValueError(f"workers = {workers} must be >= 1")
+        if int(max_retries) < 0:
+            raise ValueError(f"max_retries = {max_retries} must be >= 0")
         self.workers = int(workers)
+        self.max_retries = int(max_retries)
 
     @property
     def parallelism(self) -> int:
@@ -100,9 +105,50 @@ class LocalEngine(TaskEngine):
                 yield i, fn(item)
             return
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(self.workers, len(items))) as pool:
-            yield from pool.imap_unordered(_call_indexed,
-                                           [(fn, i, it) for i, it in enumerate(items)])
+        pending = set(range(len(items)))
+        deaths = dict.fromkeys(pending, 0)
+        while pending:
+            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)),
+                                       mp_context=ctx)
+            broken = finished = False
+            try:
+                futures = {pool.submit(fn, items[i]): i for i in sorted(pending)}
+                for fut in as_completed(futures):
+                    i = futures[fut]
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        # a worker died: the pool's unfinished tasks are lost with it (which
+                        # one crashed is unknown), so each of them counts one death
+                        broken = True
+                        break
+                    pending.discard(i)
+                    yield i, result
+                if broken:  # results that were ready when the pool broke are kept
+                    for fut, i in futures.items():
+                        if (i in pending and fut.done() and not fut.cancelled()
+                                and fut.exception() is None):
+                            pending.discard(i)
+                            yield i, fut.result()
+                finished = True
+            finally:
+                if not finished:  # interrupted, a task raised, or the caller stopped early:
+                    _terminate_workers(pool)  # do not leave tasks running
+                pool.shutdown(wait=finished and not broken, cancel_futures=True)
+            if broken:
+                for i in sorted(pending):
+                    deaths[i] += 1
+                    if deaths[i] > self.max_retries:
+                        raise EngineError(
+                            f"task {i} was unfinished in {deaths[i]} process pools whose "
+                            f"worker died (max_retries = {self.max_retries})")
+
+
+def _terminate_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM the pool's worker processes (ProcessPoolExecutor has no terminate())."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.terminate()
 
 
 def is_loopback_address(address: str) -> bool:
@@ -239,7 +285,7 @@ def make_engine(name: str = "local", workers: int = 1, address: str | None = Non
     if name == "local":
         if address:
             raise ValueError(f"--address {address!r} is only used with --engine ray")
-        return LocalEngine(workers)
+        return LocalEngine(workers, max_retries=max_retries)
     return RayEngine(address=address, num_cpus=workers, task_cpus=task_cpus,
                      max_retries=max_retries)
 
@@ -261,7 +307,7 @@ def add_engine_arguments(parser: Any, workers_help: str = "worker processes / Ra
                         "local Ray instance on 127.0.0.1 with --workers CPUs is started")
     parser.add_argument("--workers", type=int, default=1, help=workers_help)
     parser.add_argument("--max-retries", type=int, default=3,
-                        help="Ray: retries of a task whose worker process died")
+                        help="retries of a task whose worker process died (local and Ray)")
 
 
 def engine_from_args(args: Any) -> TaskEngine:

@@ -240,19 +240,16 @@ def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[M
 
 
 def simulator_version() -> dict:
-    """Provenance of the simulator: ``gran_sim``'s own version hash when it defines one
-    (``gran_sim.SIM_VERSION`` or ``gran_sim.simulator_version()``), the sha256 of its
-    source files, and the git commit of src/gran_sim (with a dirty flag) when in a git
-    checkout."""
+    """Provenance of the simulator: ``gran_sim.version.simulator_version()`` (the hash of
+    the code that decides simulation results), the host's arithmetic signature
+    (``gran_sim.version.host_signature()``: Taichi compiles its kernels for the host CPU, so
+    the bits of a simulation are those of a CPU family), the sha256 of the package's source
+    files, and the git commit of src/gran_sim (with a dirty flag) when in a git checkout."""
     import gran_sim
+    from gran_sim.version import host_signature
+    from gran_sim.version import simulator_version as sim_version
 
-    out: dict = {}
-    own = getattr(gran_sim, "SIM_VERSION", None)
-    fn = getattr(gran_sim, "simulator_version", None)
-    if own is None and callable(fn):
-        own = fn()
-    if own is not None:
-        out["sim_version"] = str(own)
+    out: dict = {"sim_version": sim_version(), "host": host_signature()}
     pkg = Path(gran_sim.__file__).resolve().parent
     h = hashlib.sha256()
     for f in sorted(pkg.glob("*.py")):
@@ -269,7 +266,6 @@ def simulator_version() -> dict:
             out["git_dirty"] = bool(dirty.stdout.strip())
     except (OSError, subprocess.SubprocessError):
         pass
-    out.setdefault("sim_version", out.get("git_commit", out["source_sha256"][:16]))
     return out
 
 

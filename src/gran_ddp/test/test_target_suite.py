@@ -17,6 +17,7 @@ from gran_ddp.target_suite import (
     suite_specs,
 )
 from gran_ddp.targets import TargetError, load_target
+from gran_sim.version import host_signature, simulator_version
 
 DT = 1 / 60
 STEPS = 90  # SimConfig().controlled_steps
@@ -102,7 +103,9 @@ def test_tiny_suite_files_and_provenance(tiny_suite):
         assert m["split"] == entry["split"] and m["seed"] == entry["seed"]
         assert m["config"]["scene"]["n_particles"] == 200
         assert m["motion"]["family"] in ("push", "oscillation")
-        assert len(m["simulator"]["source_sha256"]) == 64 and m["simulator"]["sim_version"]
+        assert len(m["simulator"]["source_sha256"]) == 64
+        assert m["simulator"]["sim_version"] == simulator_version()  # gran_sim's own hash
+        assert m["simulator"]["host"] == host_signature()
         assert abs(m["final_box_vel"][0]) < 1e-9  # ends at rest
         spec = next(s for s in suite_specs("all") if s.name == t.name)
         np.testing.assert_array_equal(t.reference_accels, spec.accels(90, DT))

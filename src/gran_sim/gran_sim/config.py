@@ -295,14 +295,16 @@ class SolverConfig:
 
     `flip_ratio` blends the particle velocity update of G2P: v_p = flip_ratio (v_p + grid
     velocity change) + (1 - flip_ratio) APIC velocity (the affine matrix C stays APIC's).
-    0 (default, the dataset's) is pure APIC. Each APIC transfer removes the sub-cell part of
-    the velocity field, which a frictional floor creates in the basal layer every substep:
-    with the elastic CFL's 367 substeps per frame that dissipation shortens a column-collapse
-    runout at a fixed cell (r(a = 1, DP) 1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps) and
-    makes it converge slowly (+18-22 % from L0/dx = 20 to 40). 0.98: +3.0 % (DP) / +3.8 %
-    (NGF) at a = 1, substep-independent within 1 % (bench/floor_friction.py, the slow
-    convergence tests). Not yet the default: the dataset and the reference model were made
-    with APIC.
+    The default 0.99 (the dataset's and the reference model's since simulator
+    gran_sim-470bb3655d6c) is the first blend under which the column-collapse runout
+    converged for both materials, within 3.4 % from L0/dx = 20 to 40 at a = 1 and a = 2
+    (bench/flip_convergence.py 0.99, 15 Dec); NGF a = 2 is marginal and host-dependent
+    (-5.5 % on another CPU, bench/results/validate_sim.json). 0 is pure APIC, the simulator
+    before: each APIC transfer removes the sub-cell part of the velocity field, which a
+    frictional floor creates in the basal layer every substep; with the elastic CFL's 367
+    substeps per frame that dissipation shortens a runout at a fixed cell (r(a = 1, DP)
+    1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps) and makes it converge slowly (+18-22 %
+    from L0/dx = 20 to 40).
     """
 
     frame_dt: float = 1.0 / 60.0   # time between recorded frames [s]
@@ -313,7 +315,7 @@ class SolverConfig:
     max_substeps: int = 4000       # refuse configurations needing more substeps per frame
     grid_margin: int = 3           # grid cells outside the walls and below the floor
     arch: str = "cpu"              # taichi backend: "cpu" (default) or "cuda"/"gpu"/...
-    flip_ratio: float = 0.0        # FLIP share of the G2P velocity update (0: pure APIC)
+    flip_ratio: float = 0.99       # FLIP share of the G2P velocity update (0: pure APIC)
 
     def __post_init__(self) -> None:
         _check_range("solver.frame_dt", self.frame_dt, 0.0, 1.0, lo_open=True)

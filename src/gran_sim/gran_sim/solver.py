@@ -5,9 +5,10 @@ P2G (quadratic B-splines, APIC/MLS affine momentum, Kirchhoff stress force) -> g
 (body force g - a_box in the box frame, floor and side walls as static separating Coulomb
 boundaries) -> [NGF: 5-point Laplacian of the fluidity on the grid] -> G2P (velocity, affine
 matrix, advection, clamping to the box, constitutive update in principal Hencky strain).
-The G2P velocity is APIC's by default; cfg.solver.flip_ratio = f > 0 blends in FLIP,
-v_p = f (v_p + interpolated grid velocity change of the substep) + (1 - f) v_APIC, which
-keeps the sub-cell velocity structure APIC drops once per substep (see SolverConfig).
+The G2P velocity blends FLIP into APIC's with f = cfg.solver.flip_ratio (default 0.99; 0 is
+pure APIC): v_p = f (v_p + interpolated grid velocity change of the substep) + (1 - f)
+v_APIC, which keeps the sub-cell velocity structure APIC drops once per substep (see
+SolverConfig).
 
 The simulation runs in the box frame (origin: bottom centre of the inner floor, axes of the
 world): the box only translates, so the frame is non-inertial without Coriolis or

@@ -60,6 +60,23 @@ class CollapseResult:
     substeps: int          # substeps per frame
 
 
+def static_angle_deg(cfg: SimConfig) -> float:
+    """Static friction angle theta [deg]: arctan(mu_s) (NGF) or phi (Drucker-Prager)."""
+    return (math.degrees(math.atan(cfg.ngf.mu_s)) if cfg.material == "ngf"
+            else cfg.dp.friction_angle_deg)
+
+
+def slope_band(material: str, a: float) -> tuple[float, float]:
+    """(lower, upper) deposit slope [deg] accepted for a collapse of aspect ratio a of the
+    default `material`: at most theta + 2 (a flow-arrested deposit lies below the static
+    angle); for a <= 1 at least theta - 10 (the failed wedge rests near theta); for a >= 2
+    at least arctan(0.8 a^0.4 / (1 + r_mu(I)(a))) (the spread deposit's H_inf / L_inf)."""
+    theta = static_angle_deg(SimConfig(material=material))
+    lo = (theta - 10.0 if a <= 1.0
+          else math.degrees(math.atan(0.8 * a ** 0.4 / (1.0 + mu_i_runout(a)))))
+    return lo, theta + 2.0
+
+
 def deposit_slope(pos: np.ndarray, x_lo: float, x_hi: float, dx: float) -> float:
     """Slope [deg] of a deposit surface where its height is 25..75 % of its maximum
     (positive: falling toward +x). pos [n, 2] [m]; bins of 2 dx between x_lo and x_hi."""

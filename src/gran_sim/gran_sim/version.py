@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+import platform
 from functools import lru_cache
 from pathlib import Path
 
@@ -21,9 +22,10 @@ SIM_MODULES = ("solver.py", "materials.py", "config.py")
 # (the hash is conservative: it changes with any code, also code a default config does not
 # run). A version enters only with a check: test_version.py re-simulates the committed
 # preset targets, made by that code, from their own motion and requires equality.
-COMPATIBLE_VERSIONS = {
-    "gran_sim-d08de9fa2f5c": "adds the optional FLIP blend solver.flip_ratio; the default "
-                             "(flip_ratio = 0, APIC) does not run it",
+COMPATIBLE_VERSIONS: dict[str, str] = {
+    # none: gran_sim-d08de9fa2f5c and gran_sim-656a2234978b (pure APIC by default, the
+    # FLIP blend an option) made the data of the models before; this version's default
+    # blend solver.flip_ratio = 0.99 changes every simulation
 }
 
 
@@ -58,3 +60,33 @@ def simulator_version() -> str:
     """Version string of the simulator code in this installation, e.g. 'gran_sim-1a2b3c4d5e6f'."""
     here = Path(__file__).resolve().parent
     return "gran_sim-" + source_digest([here / m for m in SIM_MODULES])[:12]
+
+
+# CPU features that change the machine code Taichi's LLVM back end emits for the host (and
+# with it the rounding of a simulation): vector widths and fused multiply-add
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512vl",
+             "avx512bw", "amx_tile")
+
+
+@lru_cache(maxsize=1)
+def host_signature() -> str:
+    """"<machine>/<CPU model>/<ISA flags>" of this host, e.g. "x86_64/AMD EPYC/avx,avx2,fma".
+
+    A simulation is bitwise reproducible for one configuration and seed on one host kind;
+    on a CPU of another family or feature set the same code rounds differently (measured:
+    the presets made on the hosts of 15 Dec re-simulate 0.3 mm apart on an AVX2-only AMD
+    EPYC, 21 Dec), so bitwise checks compare hosts of the same signature only.
+    """
+    model, flags = "unknown", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, val = line.partition(":")
+            key = key.strip()
+            if key == "model name" and model == "unknown":
+                model = " ".join(val.split())
+            elif key == "flags" and not flags:
+                flags = set(val.split())
+    except OSError:
+        model = platform.processor() or "unknown"
+    isa = ",".join(f for f in ISA_FLAGS if f in flags)
+    return f"{platform.machine()}/{model}/{isa}"

@@ -101,9 +101,9 @@ def test_bad_values_raise(kwargs, match):
 
 
 def test_flip_ratio_option():
-    """solver.flip_ratio: default 0 (pure APIC, the dataset's transfer), values in [0, 1)
+    """solver.flip_ratio: default 0.99 (the dataset's transfer; 0 is pure APIC), values in [0, 1)
     accepted, anything else names itself and the allowed range."""
-    assert SimConfig().solver.flip_ratio == 0.0
+    assert SimConfig().solver.flip_ratio == 0.99
     cfg = SimConfig.from_dict(dict(solver=dict(flip_ratio=0.9)))
     assert SimConfig.from_dict(cfg.to_dict()).solver.flip_ratio == 0.9
     for bad, rule in ((1.0, "< 1.0"), (-0.1, ">= 0.0")):

@@ -58,9 +58,8 @@ def test_model_sim_version_check(tmp_path):
 
 
 def test_version_covers_the_flip_transfer(tmp_path):
-    """The optional FLIP blend (solver.flip_ratio, config.py; its kernel code, solver.py)
-    is in the hashed modules: changing its code changes the version although the default
-    (flip_ratio = 0) does not run it."""
+    """The FLIP blend (solver.flip_ratio, config.py; its kernel code, solver.py) is in the
+    hashed modules: changing its code changes the version."""
     from pathlib import Path
 
     import gran_sim.version as version

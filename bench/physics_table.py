@@ -1,0 +1,139 @@
+"""The README physics table, generated from the JSON files of bench/validate_sim.py.
+
+Each row states the default simulator's result, the earlier simulator's (--before, e.g.
+pure APIC) in brackets after it, and what the tests require; numbers are rounded as the
+README prints them. Out-of-band values are marked bold.
+
+Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/physics_table.py
+       --json bench/results/validate_sim.json
+       [--before bench/results/validate_sim_apic.json] [--label-before APIC]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+from gran_sim.validation import collapse_band, slope_band
+
+
+def _bold(text: str, out: bool) -> str:
+    return f"**{text}**" if out else text
+
+
+def _collapse(doc: dict, m: str, a: float, L0: float) -> dict | None:
+    for r in doc.get("collapse", []):
+        if r["material"] == m and r["a"] == a and abs(r["L0"] - L0) < 1e-9:
+            return r
+    return None
+
+
+def _conv(doc: dict, m: str, a: float) -> tuple[float, float] | None:
+    rs = {r["cells"]: r["r"] for r in doc.get("convergence", [])
+          if r["material"] == m and r["a"] == a}
+    return (rs[20], rs[40]) if 20 in rs and 40 in rs else None
+
+
+def _per_size(doc: dict, m: str, a: float, cell) -> str:
+    """cell(row) of the L0 = 0.06 and 0.10 m collapses at aspect ratio a, "-" if missing."""
+    rows = (_collapse(doc, m, a, L0) for L0 in (0.06, 0.10))
+    return " / ".join("-" if r is None else cell(r) for r in rows)
+
+
+def runout_cell(doc: dict, m: str, a: float) -> str:
+    return _per_size(doc, m, a, lambda r: _bold(f"{r['r']:.2f}",
+                                               not r["lube"] <= r["r"] <= r["mu_i"]))
+
+
+def h_cell(doc: dict, m: str, a: float) -> str:
+    def cell(r: dict) -> str:
+        dev = r["h_ratio"] / r["a^-0.6"] - 1.0
+        return _bold(f"{r['h_ratio']:.3f} ({100 * dev:+.1f} %)", abs(dev) > 0.2)
+    return _per_size(doc, m, a, cell)
+
+
+def slope_cell(doc: dict, m: str, L0: float) -> str:
+    vals = []
+    for a in (0.5, 1.0, 2.0, 4.0):
+        r = _collapse(doc, m, a, L0)
+        if r is None:
+            vals.append("-")
+            continue
+        lo, hi = slope_band(m, a)
+        vals.append(_bold(f"{r['slope_deg']:.1f}", not lo <= r["slope_deg"] <= hi))
+    return " / ".join(vals)
+
+
+def conv_cell(doc: dict, m: str, a: float) -> str:
+    c = _conv(doc, m, a)
+    if c is None:
+        return "-"
+    ch = c[1] / c[0] - 1.0
+    return _bold(f"{c[0]:.3f} -> {c[1]:.3f} ({100 * ch:+.1f} %)", abs(ch) > 0.05)
+
+
+def layer_cell(doc: dict, m: str) -> str:
+    for r in doc.get("layer", []):
+        if r["material"] == m:
+            return (f"rest from {r['rest_time_s']:.2f} s, {r['max_speed_after_1s_mm_s']:.2f} "
+                    f"mm/s after 1 s, oscillation {r['surface_osc_mm']:.4f} mm")
+    return "-"
+
+
+def volume_cell(doc: dict, m: str) -> str:
+    for r in doc.get("layer", []):
+        if r["material"] == m:
+            je = r.get("j_over_je")
+            extra = (f", J/J_e {je:.1e}" if je is not None and not math.isnan(je) else "")
+            return f"J {r['j_error']:.1e}{extra}"
+    return "-"
+
+
+def table(doc: dict, before: dict | None = None, label: str = "before") -> str:
+    """Markdown table: one row per check, the default's result first, then --before's."""
+    def both(fn, *args) -> str:
+        now = fn(doc, *args)
+        return now if before is None else f"{now} [{label}: {fn(before, *args)}]"
+
+    rows = ["| check | NGF | DP | required |", "|---|---|---|---|"]
+    rows.append(f"| wide settled layer, 0.45 m x 0.10 m (geostatic start) | "
+                f"{both(layer_cell, 'ngf')} | {both(layer_cell, 'dp')} | "
+                f"< 1 mm/s within 1 s; < 0.1 mm after 0.5 s |")
+    rows.append(f"| volume: tracked J vs occupied volume (same layer); NGF J/J_e | "
+                f"{both(volume_cell, 'ngf')} | {both(volume_cell, 'dp')} | 5e-3; 1e-3 |")
+    for a in (0.5, 1.0, 2.0, 4.0):
+        lo, hi = collapse_band(a)
+        rows.append(f"| runout r, a = {a:g}, L0 = 0.06 / 0.10 m | {both(runout_cell, 'ngf', a)}"
+                    f" | {both(runout_cell, 'dp', a)} | [{lo:.2f}, {hi:.2f}] |")
+    for a in (2.0, 4.0):
+        rows.append(f"| H_inf/H0, a = {a:g} (a^-0.6 = {a ** -0.6:.3f}), L0 = 0.06 / 0.10 m | "
+                    f"{both(h_cell, 'ngf', a)} | {both(h_cell, 'dp', a)} | within 20 % |")
+    for L0 in (0.06, 0.10):
+        rows.append(f"| deposit slope [deg], a = 0.5 / 1 / 2 / 4, L0 = {L0:.2f} m | "
+                    f"{both(slope_cell, 'ngf', L0)} | {both(slope_cell, 'dp', L0)} | "
+                    "a <= 1: [theta - 10, theta + 2]; a >= 2: [arctan(0.8 a^0.4 / "
+                    "(1 + r_mu(I))), theta + 2] |")
+    for a in (1.0, 2.0):
+        rows.append(f"| convergence L0/dx = 20 -> 40, a = {a:g}, L0 = 0.10 m | "
+                    f"{both(conv_cell, 'ngf', a)} | {both(conv_cell, 'dp', a)} | <= 5 % |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", required=True, help="validate_sim.py JSON of the default")
+    ap.add_argument("--before", default="", help="validate_sim.py JSON to compare with")
+    ap.add_argument("--label-before", default="APIC")
+    args = ap.parse_args()
+    with open(args.json) as f:
+        doc = json.load(f)
+    before = None
+    if args.before:
+        with open(args.before) as f:
+            before = json.load(f)
+    print(table(doc, before, args.label_before))
+
+
+if __name__ == "__main__":
+    main()

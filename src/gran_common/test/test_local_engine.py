@@ -1,0 +1,58 @@
+"""The local process-pool engine survives workers that die: a task whose worker process is
+killed (here: os._exit, as a segfault in a native library or the OOM killer would) runs
+again in a fresh pool and every result arrives once; a task that kills its worker every
+time fails with an EngineError naming it instead of hanging; an exception raised by the
+task itself is re-raised as itself and not retried."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from gran_common.engine import EngineError, LocalEngine
+
+
+def _square_or_die(arg: tuple[str, int, str]) -> int:
+    """value**2; mode "once": the first attempt of value 2 kills its worker process;
+    "always": every attempt of value 2 does; "raise": value 2 raises ValueError."""
+    marker_dir, value, mode = arg
+    if value == 2:
+        marker = Path(marker_dir) / f"attempt_{os.getpid()}"
+        attempts = len(list(Path(marker_dir).glob("attempt_*")))
+        marker.touch()
+        if mode == "raise":
+            raise ValueError(f"bad value {value}")
+        if mode == "always" or (mode == "once" and attempts == 0):
+            os._exit(13)
+    return value * value
+
+
+def test_dead_worker_task_is_rerun(tmp_path):
+    items = [(str(tmp_path), v, "once") for v in range(6)]
+    out = list(LocalEngine(2, max_retries=2).map_unordered(_square_or_die, items))
+    assert sorted(i for i, _ in out) == list(range(6)), out  # every index exactly once
+    assert dict(out) == {i: i * i for i in range(6)}
+    assert len(list(tmp_path.glob("attempt_*"))) == 2  # crashed once, then succeeded
+
+
+def test_task_that_always_kills_its_worker_fails_naming_it(tmp_path):
+    items = [(str(tmp_path), v, "always") for v in range(4)]
+    with pytest.raises(EngineError, match=r"task 2 was unfinished in 2 process pools .*"
+                                          r"max_retries = 1"):
+        list(LocalEngine(2, max_retries=1).map_unordered(_square_or_die, items))
+    assert len(list(tmp_path.glob("attempt_*"))) == 2  # the first run and one retry
+
+
+def test_task_exception_is_reraised_not_retried(tmp_path):
+    items = [(str(tmp_path), v, "raise") for v in range(4)]
+    with pytest.raises(ValueError, match="bad value 2"):
+        LocalEngine(2, max_retries=3).map(_square_or_die, items)
+    assert len(list(tmp_path.glob("attempt_*"))) == 1
+
+
+def test_bad_arguments_name_the_value():
+    with pytest.raises(ValueError, match="workers = 0 must be >= 1"):
+        LocalEngine(0)
+    with pytest.raises(ValueError, match="max_retries = -1 must be >= 0"):
+        LocalEngine(2, max_retries=-1)

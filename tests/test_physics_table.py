@@ -1,0 +1,43 @@
+"""The README physics table is generated from the committed validation results
+(bench/physics_table.py over bench/results/validate_sim.json and validate_sim_apic.json):
+it fails when the README and the JSON files disagree, and the generator marks exactly the
+out-of-band values (known answers on a hand-made row)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+
+from rosutil import ROOT
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("physics_table",
+                                                  ROOT / "bench" / "physics_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_readme_physics_table_matches_the_committed_results():
+    mod = _module()
+    res = ROOT / "bench" / "results"
+    doc = json.loads((res / "validate_sim.json").read_text())
+    before = json.loads((res / "validate_sim_apic.json").read_text())
+    table = mod.table(doc, before, "APIC")
+    assert table in (ROOT / "README.md").read_text(), (
+        "README physics table differs from `python bench/physics_table.py --json "
+        "bench/results/validate_sim.json --before bench/results/validate_sim_apic.json`")
+    assert doc["flip_ratio"] == 0.99 and before.get("flip_ratio", 0.0) == 0.0  # APIC
+
+
+def test_out_of_band_values_are_bold():
+    mod = _module()
+    row = {"material": "ngf", "L0": 0.06, "lube": 1.2, "mu_i": 2.2, "h_ratio": 1.0,
+           "a^-0.6": 1.0, "slope_deg": 20.0}
+    doc = {"collapse": [{**row, "a": 1.0, "r": 1.19}, {**row, "a": 1.0, "L0": 0.10, "r": 1.5}],
+           "convergence": [{"material": "dp", "a": 2.0, "cells": 20, "r": 4.0},
+                           {"material": "dp", "a": 2.0, "cells": 40, "r": 4.3}]}
+    assert mod.runout_cell(doc, "ngf", 1.0) == "**1.19** / 1.50"
+    assert mod.conv_cell(doc, "dp", 2.0) == "**4.000 -> 4.300 (+7.5 %)**"
+    # NGF theta = arctan(0.7) = 35.0 deg: a = 1 accepts [25.0, 37.0] deg
+    assert mod.slope_cell(doc, "ngf", 0.06).startswith("- / **20.0** / -")
