@@ -74,3 +74,26 @@ def test_version_covers_the_flip_transfer(tmp_path):
                                       "self.flip * (self.v[b, p] + 0.5 * dv_flip)"))
     other = [changed if f.name == "solver.py" else f for f in files]
     assert source_digest(other) != source_digest(files)
+
+
+def test_host_signature_names_machine_cpu_and_isa(monkeypatch, tmp_path):
+    """host_signature() = "<machine>/<CPU model>/<ISA flags that change codegen>"; targets
+    record it, so that bitwise checks compare hosts of one kind (tests/test_sim_compat.py)."""
+    import platform
+
+    import gran_sim.version as version
+    sig = version.host_signature()
+    machine, model, isa = sig.split("/")
+    assert machine == platform.machine() and model
+    assert all(f in version.ISA_FLAGS for f in isa.split(",") if f)
+    version.host_signature.cache_clear()
+    fake = tmp_path / "cpuinfo"
+    fake.write_text("model name\t: Test  CPU  9000\nflags\t\t: fpu avx2 sse4_2 avx512f xyz\n"
+                    "model name\t: second core\nflags\t\t: fpu\n")
+    real_path = version.Path
+    monkeypatch.setattr(version, "Path", lambda p: fake if p == "/proc/cpuinfo" else real_path(p))
+    try:
+        expected = f"{platform.machine()}/Test CPU 9000/sse4_2,avx2,avx512f"
+        assert version.host_signature() == expected
+    finally:
+        version.host_signature.cache_clear()
