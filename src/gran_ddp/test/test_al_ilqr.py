@@ -107,7 +107,11 @@ def test_min_energy_terminal_rest_matches_closed_form():
     dyn = LinearDynamics(A, B)
     cost = GranularCost(0.0, 0.0, R, np.zeros(2))
     cons = TaskConstraints(terminal=(LinearConstraint(np.eye(2), x_T, "eq", "rest"),))
-    res = al_ilqr.solve(dyn, cost, cons, x0, np.zeros((N, 1)), _opts())
+    # tolerance 1e-8: the multiplier iteration shrinks the violation ~7x per outer step; at
+    # 7.3e-9 the penalty's conditioning reaches float64 rounding and, on some hosts (AMD
+    # EPYC AVX2, 21 Dec), the inner solve can no longer decrease the cost
+    # (regularisation_limit) before 1e-9; 1e-8 is met on every host tried
+    res = al_ilqr.solve(dyn, cost, cons, x0, np.zeros((N, 1)), _opts(constraint_tol=1e-8))
     assert res.termination == "converged" and res.converged
     G = np.stack([np.linalg.matrix_power(A, N - 1 - k) @ B[:, 0] for k in range(N)], axis=1)
     e = x_T - np.linalg.matrix_power(A, N) @ x0
@@ -118,9 +122,9 @@ def test_min_energy_terminal_rest_matches_closed_form():
     np.testing.assert_allclose(res.multipliers_terminal[0], nu_star, rtol=1e-5)
     assert np.max(np.abs(np.diff(res.U[:, 0], 2))) < 1e-6  # linear in k (closed form)
     np.testing.assert_allclose(res.X[-1], x_T, atol=1e-8)
-    assert res.violation <= 1e-9
+    assert res.violation <= 1e-8
     # the multiplier iteration converges: violations fall to the tolerance
-    assert res.violation_history[0] > 1e-3 and res.violation_history[-1] <= 1e-9
+    assert res.violation_history[0] > 1e-3 and res.violation_history[-1] <= 1e-8
     assert res.outer_iterations >= 3
 
 
