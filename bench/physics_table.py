@@ -72,21 +72,25 @@ def conv_cell(doc: dict, m: str, a: float) -> str:
     return _bold(f"{c[0]:.3f} -> {c[1]:.3f} ({100 * ch:+.1f} %)", abs(ch) > 0.05)
 
 
+def _layer(doc: dict, m: str) -> dict | None:
+    return next((r for r in doc.get("layer", []) if r["material"] == m), None)
+
+
 def layer_cell(doc: dict, m: str) -> str:
-    for r in doc.get("layer", []):
-        if r["material"] == m:
-            return (f"rest from {r['rest_time_s']:.2f} s, {r['max_speed_after_1s_mm_s']:.2f} "
-                    f"mm/s after 1 s, oscillation {r['surface_osc_mm']:.4f} mm")
-    return "-"
+    r = _layer(doc, m)
+    if r is None:
+        return "-"
+    return (f"rest from {r['rest_time_s']:.2f} s, {r['max_speed_after_1s_mm_s']:.2f} "
+            f"mm/s after 1 s, oscillation {r['surface_osc_mm']:.4f} mm")
 
 
 def volume_cell(doc: dict, m: str) -> str:
-    for r in doc.get("layer", []):
-        if r["material"] == m:
-            je = r.get("j_over_je")
-            extra = (f", J/J_e {je:.1e}" if je is not None and not math.isnan(je) else "")
-            return f"J {r['j_error']:.1e}{extra}"
-    return "-"
+    r = _layer(doc, m)
+    if r is None:
+        return "-"
+    je = r.get("j_over_je")
+    extra = f", J/J_e {je:.1e}" if je is not None and not math.isnan(je) else ""
+    return f"J {r['j_error']:.1e}{extra}"
 
 
 def table(doc: dict, before: dict | None = None, label: str = "before") -> str:

@@ -12,10 +12,10 @@ Command: `ros2 run gran_eval compare_results --before OLD.json --after NEW.json`
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
-from statistics import median
 from typing import Any
+
+from .results import FORMAT, ResultsError, _load_json, _median
 
 MODE_LABEL = {"open_loop": "open loop", "feedback": "feedback", "mpc": "MPC"}
 TIE_MM = 0.005  # [mm] A-D differences below this count as equal (results print 0.01 mm)
@@ -27,11 +27,11 @@ class CompareError(ValueError):
 
 def _load(path: str | Path) -> dict[str, Any]:
     try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        doc = _load_json(path, "results file")
+    except ResultsError as err:
         raise CompareError(f"{path}: not a readable results JSON ({err})") from err
-    fmt = doc.get("format") if isinstance(doc, dict) else None
-    if not str(fmt).startswith("gran_eval.results/"):
+    fmt = doc.get("format")
+    if not str(fmt).startswith(FORMAT.split("/")[0] + "/"):
         raise CompareError(f"{path}: format {fmt!r} is not a gran_eval.results file")
     return doc
 
@@ -56,8 +56,7 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 
 
 def _med(d: dict[str, float], names: set[str]) -> float | None:
-    vals = [d[n] for n in names if n in d]
-    return median(vals) if vals else None
+    return _median([d[n] for n in names if n in d])
 
 
 def _worst(d: dict[str, float], names: set[str]) -> float | None:
