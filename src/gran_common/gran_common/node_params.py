@@ -94,11 +94,17 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
         MultiThreadedExecutor,
         SingleThreadedExecutor,
     )
-    # A Ctrl-C during the start-up is remembered as well as raised: code in the start-up that
-    # swallows the KeyboardInterrupt (a broad except in a library) cannot lose it.
+    # While the node is built (loading a model, scripting it, compiling Taichi) a Ctrl-C ends
+    # the process at once (`_exit_interrupted`): raised as a KeyboardInterrupt inside library
+    # code it was swallowed or left a half-imported module behind (exit 1 with a traceback) or
+    # a hung process (tests/test_fuzz_nodes.py). Once the node is built it is remembered as
+    # well as raised, and the normal clean-up runs.
     interrupted: list[int] = []
+    started = threading.Event()
 
     def on_sigint(signum: int, frame: Any) -> None:
+        if not started.is_set():
+            _exit_interrupted(prog)
         interrupted.append(signum)
         raise KeyboardInterrupt
 
@@ -114,6 +120,7 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
     node = None
     try:
         node = make_node()
+        started.set()
         if interrupted:
             raise KeyboardInterrupt
         executor.add_node(node)
@@ -141,20 +148,49 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
     return 0
 
 
+def _exit_interrupted(prog: str) -> None:
+    """End the process now with "<prog>: interrupted" on stderr and exit code 130, without
+    unwinding: for a Ctrl-C while imports or a node's start-up run, where nothing has been
+    recorded yet and a KeyboardInterrupt raised inside library code can be swallowed or leave
+    a module half imported."""
+    import os
+    import sys
+
+    try:
+        sys.stdout.flush()
+        sys.stderr.write(f"{prog}: interrupted\n")
+        sys.stderr.flush()
+    finally:
+        os._exit(130)
+
+
 def quiet_interrupt(prog: str) -> Any:
     """Decorator of an executable's main: Ctrl-C at any moment (also while its imports or
-    start-up run, before spin_node takes over) ends it with "<prog>: interrupted" on stderr
-    and exit code 130, not a traceback."""
+    start-up run, before spin_node or the executable's own handler takes over) ends it with
+    "<prog>: interrupted" on stderr and exit code 130, not a traceback.
+
+    Until main installs its own SIGINT handler (spin_node, a recorder's stop flag), a Ctrl-C
+    ends the process at once (`_exit_interrupted`); the previous handler is restored when
+    main returns, so an in-process caller keeps its own."""
     import functools
+    import signal
     import sys
+    import threading
 
     def wrap(main: Any) -> Any:
         @functools.wraps(main)
         def run(*args: Any, **kwargs: Any) -> int:
+            previous = None
+            if threading.current_thread() is threading.main_thread():
+                previous = signal.signal(signal.SIGINT,
+                                         lambda signum, frame: _exit_interrupted(prog))
             try:
                 return main(*args, **kwargs)
             except KeyboardInterrupt:
                 print(f"{prog}: interrupted", file=sys.stderr)
                 return 130
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGINT, previous)
         return run
     return wrap

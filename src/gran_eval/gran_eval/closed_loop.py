@@ -230,7 +230,10 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         print(f"closed_loop: cannot create {logs}: {err}", file=sys.stderr)
         return 2
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the run like Ctrl-C
+    # from here on Ctrl-C and SIGTERM end the run through its clean-up (children stopped,
+    # summary.json written); before, quiet_interrupt ends it at once (nothing started)
+    signal.signal(signal.SIGINT, _raise_interrupt)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     # the simulator starts from the target's initial frames: same width and seed
     width = target.box_width or 0.4
     seed = int(target.meta.get("seed", 0))
