@@ -9,7 +9,7 @@ ddp_node:
     mpc_iterations: 5      # iLQR cap of one MPC re-plan
     replan_interval: 1     # MPC: a real-time iteration every this many steps
     u_max: 8.0             # [m/s^2] control bound
-    control_weight: 0.1    # [s^4/m^2] R of open_loop and feedback plans
+    control_weight: 0.03   # [s^4/m^2] R of open_loop and feedback plans
     mpc_control_weight: 0.03  # [s^4/m^2] R of mpc plans and re-plans (tuning targets)
     feedback_gain: 1.0     # scale of K (X - X_bar) in feedback and mpc (0: open loop)
     max_feedback: 2.0      # [m/s^2] bound on |K (X - X_bar)| in feedback mode (0: none)

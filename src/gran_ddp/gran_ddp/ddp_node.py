@@ -53,7 +53,7 @@ SPECS = [
     ParamSpec("replan_interval", 1, "MPC: one real-time iteration (gran_ddp.rti) every this "
               "many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
-    ParamSpec("control_weight", 0.1, "[s^4/m^2] R of open_loop and feedback plans", 0.0, 1e6),
+    ParamSpec("control_weight", 0.03, "[s^4/m^2] R of open_loop and feedback plans", 0.0, 1e6),
     ParamSpec("mpc_control_weight", 0.03, "[s^4/m^2] R of the mpc mode's plan and re-plans "
               "(chosen on the tuning targets, results/tuning)", 0.0, 1e6),
     ParamSpec("feedback_gain", 1.0, "scale of the plan's feedback K (X - X_bar) in the "

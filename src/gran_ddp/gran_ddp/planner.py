@@ -39,14 +39,19 @@ class PlannerConfig:
     # Jacobians every r-th accepted step, Broyden-corrected in between (gran_ddp.ilqr; 1 =
     # exact iLQR; bench/bench_ddp.py's "new" plan uses 3)
     relinearise_every: int = 1
-    # R = 0.1 s^4/m^2: with the terminal weight Q = 1e3 1/m^2 this keeps the Gauss-Newton
-    # steps inside the region where the learned model is accurate (R = 1e-4 gave accepted
-    # step sizes of 1/64 .. 1/32 and a 10x slower cost decrease on the reference model).
-    weights: CostWeights = field(default_factory=lambda: CostWeights(control=0.1))
+    # R [s^4/m^2] of open-loop and feedback plans. With the terminal weight Q = 1e3 1/m^2, R
+    # keeps the Gauss-Newton steps inside the region where the learned model is accurate
+    # (R = 1e-4 gave accepted step sizes of 1/64 .. 1/32 and a 10x slower cost decrease).
+    # Chosen on the tuning targets only (`ros2 run gran_ddp tune`, results/tuning): 0.1 on
+    # the APIC simulator; on the FLIP-blend simulator and its model R = 0.03 gave open loop
+    # median / worst A-D 7.19 / 11.63 mm against 10.58 / 17.55 at 0.1, and feedback 5.04 /
+    # 11.12 against 7.70 / 12.22 (results/tuning/flip_control, flip_reference).
+    weights: CostWeights = field(default_factory=lambda: CostWeights(control=0.03))
     # R of the MPC mode, its first plan and every re-plan (None: weights.control). MPC
     # re-plans from the measured state at every step, so model error does not accumulate
-    # along its plan and it can leave the trust region that R = 0.1 keeps for open loop and
-    # feedback. Chosen on the tuning targets only (`ros2 run gran_ddp tune`, results/tuning).
+    # along its plan. Chosen on the tuning targets: 0.03 (FLIP-blend simulator: median /
+    # worst MPC A-D 4.20 / 5.47 mm, against 8.55 / 8.84 at 0.1 and 5.95 / 9.24 at 0.01;
+    # results/tuning/flip_reference, flip_mpc_weight).
     mpc_control_weight: float | None = 0.03
     # R of the last MPC re-plan (remaining horizon 1) [s^4/m^2]; between the first plan
     # (horizon N) and the last, R moves geometrically with the remaining horizon h:
