@@ -12,6 +12,7 @@
   <exec_depend>gran_msgs</exec_depend>
   <exec_depend>gran_common</exec_depend>
   <exec_depend>gran_model</exec_depend>
+  <exec_depend>gran_sim</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-torch</exec_depend>
 

@@ -50,6 +50,9 @@ SPECS = [
               "iLQR iteration cap of a full plan (all outer iterations of the constrained task)",
               0, 10_000),
     ParamSpec("mpc_iterations", 5, "iteration cap of one MPC re-plan", 0, 1000),
+    ParamSpec("plan_starts", 0, "starts of a full plan besides the zero command: the "
+              "library commands of lowest model-rollout cost, each refined; the best plan is "
+              "kept (gran_ddp.plan_starts; 0: the zero start only)", 0, 32),
     ParamSpec("replan_interval", 1, "MPC: one real-time iteration (gran_ddp.rti) every this "
               "many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
@@ -128,6 +131,7 @@ def main(args: list[str] | None = None) -> int:
             self.cfg = with_overrides(
                 PlannerConfig(horizon=self.p["horizon"], max_iterations=self.p["max_iterations"],
                               mpc_iterations=self.p["mpc_iterations"], u_max=self.p["u_max"],
+                              plan_starts=self.p["plan_starts"],
                               mpc_control_weight=self.p["mpc_control_weight"],
                               feedback_gain=self.p["feedback_gain"],
                               max_feedback=self.p["max_feedback"] or None),
@@ -221,7 +225,8 @@ def main(args: list[str] | None = None) -> int:
             self.target_name = target.name
             why = (f"planned toward {target.name}: {result.iterations} iterations, cost "
                    f"{result.cost_history[0]:.4g} -> {result.cost:.4g} ({result.termination}) "
-                   f"in {time.perf_counter() - t0:.2f} s; mode {mode}")
+                   f"in {time.perf_counter() - t0:.2f} s; mode {mode}"
+                   + (f"; start {result.start}" if result.start else ""))
             self.get_logger().info(why)
             return True, why
 

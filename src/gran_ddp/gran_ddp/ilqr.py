@@ -285,6 +285,8 @@ class ILQRResult:
     gains_at_nominal: bool = True  # k, K (and A, B) are about the returned X, U
     jacobian_evaluations: int = 0  # calls of dynamics.jacobians (jacobians0 not counted)
     jacobians_exact: bool = True  # A, B were evaluated at the trajectory they belong to
+    start: str = ""  # the start plan() chose among several (gran_ddp.plan_starts): "zero" or
+                     # a library name; "" when it had one start
 
     @property
     def horizon(self) -> int:

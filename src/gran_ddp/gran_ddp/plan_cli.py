@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--control-weight", type=float, default=None, help="R [s^4/m^2]")
     parser.add_argument("--control-change-weight", type=float, default=None,
                         help="penalty on (u_k - u_{k-1})^2 [s^4/m^2]")
+    parser.add_argument("--plan-starts", type=int, default=0,
+                        help="library starts besides the zero command (gran_ddp.plan_starts)")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     args = parser.parse_args(argv)
 
@@ -44,8 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ModelLoadError, TargetError) as err:
         print(f"plan: {err}", file=sys.stderr)
         return 2
-    cfg = PlannerConfig(horizon=args.horizon, max_iterations=args.max_iterations,
-                        u_max=args.u_max)
+    try:
+        cfg = PlannerConfig(horizon=args.horizon, max_iterations=args.max_iterations,
+                            u_max=args.u_max, plan_starts=args.plan_starts)
+    except ValueError as err:
+        print(f"plan: {err}", file=sys.stderr)
+        return 2
     over = {k: v for k, v in (("particle_terminal", args.terminal_weight),
                               ("control", args.control_weight),
                               ("control_change", args.control_change_weight)) if v is not None}
@@ -75,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"out": args.out, "iterations": result.iterations,
                       "initial_cost": float(result.cost_history[0]),
                       "final_cost": result.cost, "termination": result.termination,
+                      "start": result.start,
                       "wall_time_s": round(wall, 3), "rmse_B_vs_C": rmse_bc,
                       "final_box_speed": final_speed, "box_x_range": info["box_x_range"]}))
     return 0

@@ -22,7 +22,8 @@ from gran_ddp import al_ilqr
 from gran_ddp.constraints import TaskConstraints, granular_task_constraints
 from gran_ddp.costs import CostWeights, build_cost
 from gran_ddp.granular_system import GranularSystem
-from gran_ddp.ilqr import ILQROptions, ILQRResult, solve
+from gran_ddp.ilqr import ILQROptions, ILQRResult, solve, total_cost
+from gran_ddp.plan_starts import screen_starts, start_library
 from gran_ddp.targets import Target, TargetError
 
 
@@ -81,8 +82,15 @@ class PlannerConfig:
     al_inner_iterations: int = 4          # line-search cap of one inner solve
     al_penalty_init: float = 1.0e3        # mu_0 [cost units per (m/s)^2 or m^2]
     al_penalty_scaling: float = 10.0      # phi
+    # Starts of a full plan besides the zero command when no U0 is given (gran_ddp.plan_starts):
+    # the library's commands with the lowest model-rollout cost, each refined like the zero
+    # start; the plan with the lowest cost among those within constraint_tol is kept. 0: the
+    # zero start alone. Costs (1 + plan_starts) times the solver time of the first plan.
+    plan_starts: int = 0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.plan_starts, int) and 0 <= self.plan_starts <= 32):
+            raise ValueError(f"plan_starts = {self.plan_starts!r} must be an integer in [0, 32]")
         if self.horizon < 1 or self.max_iterations < 0 or self.mpc_iterations < 0:
             raise ValueError(f"horizon {self.horizon} must be >= 1 and iteration caps >= 0")
         if not self.u_max > 0:
@@ -189,6 +197,7 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
         raise ValueError(f"x0 must be a finite [{system.state_dim}] stacked state, got "
                          f"{x0.shape}")
     X_goal = goal_state(model, target, x0)
+    given = U0
     N = cfg.horizon if U0 is None else len(U0)
     U0 = np.zeros((N, 1)) if U0 is None else np.asarray(U0, dtype=np.float64).reshape(N, 1)
     cost, w_change = build_cost(system.layout, _weights_at(cfg, N), X_goal, system.dt, x0=x0)
@@ -198,8 +207,15 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
                        line_search_batch=cfg.line_search_batch, callback=callback,
                        relinearise_every=cfg.relinearise_every)
     U0 = np.clip(U0, -cfg.u_max, cfg.u_max)
+    starts = [("zero" if given is None else "", U0)]
+    if given is None and cfg.plan_starts > 0:
+        names, library = start_library(N, cfg.u_max, system.dt)
+        starts += [(name, U.reshape(N, 1)) for name, U in screen_starts(
+            lambda U: system.rollout(x0, U), lambda X, U: total_cost(cost, X, U), names,
+            library, cfg.plan_starts)]
     if not cfg.constrained:
-        return solve(system, cost, x0, U0, opts), system, X_goal
+        results = [replace(solve(system, cost, x0, U, opts), start=name) for name, U in starts]
+        return _best(results, tol=np.inf), system, X_goal
     constraints = task_constraints(system, cfg)
     al_opts = al_ilqr.ALOptions(
         max_outer_iterations=cfg.al_outer_iterations, constraint_tol=cfg.constraint_tol,
@@ -211,9 +227,17 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
             constraints.stage) and len(warm.multipliers_terminal) == len(constraints.terminal):
         multipliers0 = al_ilqr.shift_multipliers(warm, shift, N)
         penalty0 = min(max(warm.penalty, cfg.al_penalty_init), al_opts.penalty_max)
-    result = al_ilqr.solve(system, cost, constraints, x0, U0, al_opts,
-                           multipliers0=multipliers0, penalty0=penalty0)
-    return result, system, X_goal
+    results = [replace(al_ilqr.solve(system, cost, constraints, x0, U, al_opts,
+                                     multipliers0=multipliers0, penalty0=penalty0), start=name)
+               for name, U in starts]
+    return _best(results, tol=cfg.constraint_tol), system, X_goal
+
+
+def _best(results: list[ILQRResult], tol: float) -> ILQRResult:
+    """The result of lowest cost among those whose constraint violation is <= tol (all, if
+    none is); the first of equals (the zero start)."""
+    feasible = [r for r in results if getattr(r, "violation", 0.0) <= tol] or results
+    return min(feasible, key=lambda r: r.cost)
 
 
 def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,

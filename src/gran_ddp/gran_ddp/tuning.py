@@ -30,9 +30,11 @@ __all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
-    "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "rti_pipeline")
+    "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "plan_starts",
+    "rti_pipeline")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
-PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback")
+PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
+                 "plan_starts")
 # ClosedLoopController options (0 / 1 for a flag)
 CONTROLLER_NAMES = ("rti_pipeline",)
 
@@ -73,6 +75,10 @@ def setting_config(setting: dict[str, float]) -> Any:
     planner = {k: setting[k] for k in PLANNER_NAMES if k in setting}
     if "max_feedback" in planner:
         planner["max_feedback"] = planner["max_feedback"] or None  # 0: no bound
+    if "plan_starts" in planner:
+        if planner["plan_starts"] != int(planner["plan_starts"]):
+            raise ValueError(f"plan_starts = {planner['plan_starts']} must be an integer")
+        planner["plan_starts"] = int(planner["plan_starts"])
     cfg = replace(cfg, **planner)
     return with_overrides(cfg, **{k: v for k, v in setting.items()
                                   if k not in PLANNER_NAMES + CONTROLLER_NAMES})
