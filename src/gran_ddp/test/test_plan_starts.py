@@ -15,8 +15,7 @@ import torch
 
 from gran_ddp.plan_starts import screen_starts, start_library
 from gran_ddp.planner import PlannerConfig, plan, with_overrides
-from gran_ddp.targets import Target
-from tiny_model import make_tiny_model_dir
+from tiny_model import synthetic_target
 
 torch.set_num_threads(1)
 DT = 1.0 / 60.0
@@ -58,19 +57,8 @@ def test_screen_keeps_the_lowest_costs_and_drops_non_finite_rollouts():
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    from gran_model.model_io import load_model
-    return load_model(make_tiny_model_dir(tmp_path_factory.mktemp("m") / "model"))
-
-
-@pytest.fixture(scope="module")
 def target(model):
-    from gran_model.synthetic import make_synthetic_episodes
-    ep = make_synthetic_episodes(num_episodes=1, num_particles=40, hidden_modes=3,
-                                 frames=40, seed=3)[0]
-    return Target(name="synthetic", positions=ep.positions[-1],
-                  initial_positions=ep.positions[:6], initial_box=ep.box_pos[:6],
-                  initial_box_vel=ep.box_vel[:6], box_width=0.2)
+    return synthetic_target(initial_box_vel=True)
 
 
 @pytest.mark.parametrize("constrained", [True, False])

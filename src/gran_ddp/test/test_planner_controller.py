@@ -9,25 +9,14 @@ import torch
 from gran_ddp.controller import ClosedLoopController
 from gran_ddp.planner import PlannerConfig, goal_state, initial_state, plan
 from gran_ddp.targets import Target, TargetError, load_target
-from tiny_model import make_tiny_model_dir
+from tiny_model import synthetic_target
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    from gran_model.model_io import load_model
-    return load_model(make_tiny_model_dir(tmp_path_factory.mktemp("m") / "model"))
-
-
-@pytest.fixture(scope="module")
 def target(model):
-    from gran_model.synthetic import make_synthetic_episodes
-    ep = make_synthetic_episodes(num_episodes=1, num_particles=40, hidden_modes=3,
-                                 frames=40, seed=3)[0]
-    return Target(name="synthetic", positions=ep.positions[-1],
-                  initial_positions=ep.positions[:6], initial_box=ep.box_pos[:6],
-                  reference_accels=ep.accel[5:], box_width=0.2)
+    return synthetic_target(reference_accels=True)
 
 
 def test_initial_and_goal_states_follow_the_stacked_layout(model, target):
