@@ -37,6 +37,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from gran_common.process import die_with_parent
+
 ENGINES = ("local", "ray")
 
 
@@ -108,8 +110,10 @@ class LocalEngine(TaskEngine):
         pending = set(range(len(items)))
         deaths = dict.fromkeys(pending, 0)
         while pending:
+            # the workers die with this process, also when it is killed (gran_common.process)
             pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)),
-                                       mp_context=ctx)
+                                       mp_context=ctx, initializer=die_with_parent,
+                                       initargs=(os.getpid(),))
             broken = finished = False
             try:
                 futures = {pool.submit(fn, items[i]): i for i in sorted(pending)}

@@ -56,3 +56,61 @@ def test_bad_arguments_name_the_value():
         LocalEngine(0)
     with pytest.raises(ValueError, match="max_retries = -1 must be >= 0"):
         LocalEngine(2, max_retries=-1)
+
+
+def _record_pid_and_sleep(arg: tuple[str, int]) -> int:
+    marker_dir, value = arg
+    (Path(marker_dir) / f"worker_{os.getpid()}").touch()
+    import time
+    time.sleep(120)
+    return value
+
+
+def test_workers_die_with_a_killed_parent(tmp_path):
+    """SIGKILL of the process that runs the engine (no clean-up runs) takes its pool's
+    workers with it (gran_common.process.die_with_parent): a resumed run must not find the
+    killed run's workers still writing beside it."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from gran_common.engine import LocalEngine
+        from test_local_engine import _record_pid_and_sleep
+        items = [({str(tmp_path)!r}, v) for v in range(2)]
+        list(LocalEngine(2).map_unordered(_record_pid_and_sleep, items))
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(tmp_path.glob("worker_*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        pids = [int(p.name.split("_")[1]) for p in tmp_path.glob("worker_*")]
+        assert len(pids) == 2, f"workers did not start: {pids}"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+
+        def alive(pid: int) -> bool:
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    return f.read().split()[2] != "Z"
+            except FileNotFoundError:
+                return False
+
+        deadline = time.monotonic() + 10
+        while any(alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [p for p in pids if alive(p)]
+        assert not left, f"workers {left} outlived their killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for p in tmp_path.glob("worker_*"):
+            try:
+                os.kill(int(p.name.split("_")[1]), 9)
+            except ProcessLookupError:
+                pass

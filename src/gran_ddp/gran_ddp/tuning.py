@@ -98,11 +98,13 @@ def controller_options(setting: dict[str, float]) -> dict[str, Any]:
 _MODEL: Any = None
 
 
-def _worker_init(model_dir: str, threads: int) -> None:
+def _worker_init(model_dir: str, threads: int, parent_pid: int) -> None:
     global _MODEL
+    from gran_common.process import die_with_parent
     from gran_common.threads import apply_thread_policy
     from gran_model.model_io import load_model
 
+    die_with_parent(parent_pid)  # a killed sweep leaves no worker behind
     apply_thread_policy(threads)
     _MODEL = load_model(model_dir)
 
@@ -197,7 +199,7 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=_worker_init,
-                             initargs=(str(model_dir), threads)) as pool:
+                             initargs=(str(model_dir), threads, os.getpid())) as pool:
         for r in pool.map(_run_one, tasks):
             runs.append(r)
             print(json.dumps(r), flush=True)

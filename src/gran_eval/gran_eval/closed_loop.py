@@ -18,7 +18,6 @@ never a traceback (a provisional summary.json says so if closed_loop itself is S
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import re
@@ -29,6 +28,7 @@ import time
 from pathlib import Path
 
 from gran_common.node_params import quiet_interrupt
+from gran_common.process import die_with_parent
 
 MODES = {"open_loop": 0, "feedback": 1, "mpc": 2}
 PROCS = ("record", "sim", "model", "ddp")
@@ -47,22 +47,8 @@ def parse_fault(text: str) -> tuple[str, signal.Signals, int]:
     return parts[0], signal.Signals[f"SIG{parts[1]}"], step
 
 
-PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
-
-
 class RunFailed(RuntimeError):
     """A closed-loop run that cannot go on (the message is the reason for summary.json)."""
-
-
-def die_with_parent() -> None:
-    """In a child before exec: receive SIGTERM when the parent dies, even by SIGKILL
-    (Linux prctl; a no-op where it is unavailable). The node's own SIGTERM handling then
-    shuts it down cleanly (the recorder closes its bag)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
 
 
 class Proc:
