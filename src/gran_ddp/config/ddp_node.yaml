@@ -8,6 +8,7 @@ ddp_node:
     max_iterations: 20     # iLQR cap of a full plan (over all AL outer iterations)
     mpc_iterations: 5      # iLQR cap of one MPC re-plan
     plan_starts: 0         # library starts besides the zero command (gran_ddp.plan_starts)
+    mpc_plan_starts: 3     # the same for the mpc mode's first plan (tuning targets)
     replan_interval: 1     # MPC: a real-time iteration every this many steps
     u_max: 8.0             # [m/s^2] control bound
     control_weight: 0.03   # [s^4/m^2] R of open_loop and feedback plans

@@ -53,6 +53,8 @@ SPECS = [
     ParamSpec("plan_starts", 0, "starts of a full plan besides the zero command: the "
               "library commands of lowest model-rollout cost, each refined; the best plan is "
               "kept (gran_ddp.plan_starts; 0: the zero start only)", 0, 32),
+    ParamSpec("mpc_plan_starts", 3, "plan_starts of the mpc mode's first plan (chosen on the "
+              "tuning targets, results/tuning/flip_plan_starts)", 0, 32),
     ParamSpec("replan_interval", 1, "MPC: one real-time iteration (gran_ddp.rti) every this "
               "many steps", 1, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
@@ -132,6 +134,7 @@ def main(args: list[str] | None = None) -> int:
                 PlannerConfig(horizon=self.p["horizon"], max_iterations=self.p["max_iterations"],
                               mpc_iterations=self.p["mpc_iterations"], u_max=self.p["u_max"],
                               plan_starts=self.p["plan_starts"],
+                              mpc_plan_starts=self.p["mpc_plan_starts"],
                               mpc_control_weight=self.p["mpc_control_weight"],
                               feedback_gain=self.p["feedback_gain"],
                               max_feedback=self.p["max_feedback"] or None),

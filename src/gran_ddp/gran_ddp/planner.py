@@ -87,10 +87,20 @@ class PlannerConfig:
     # start; the plan with the lowest cost among those within constraint_tol is kept. 0: the
     # zero start alone. Costs (1 + plan_starts) times the solver time of the first plan.
     plan_starts: int = 0
+    # plan_starts of the MPC mode's first plan (None: plan_starts). MPC re-plans from the
+    # measured state at every step, so a start that the model rates better but gets wrong is
+    # corrected, while open loop follows it (tuning targets, `tune --grid plan_starts=3
+    # --modes open_loop mpc`, results/tuning/flip_plan_starts: MPC median / worst A-D 4.13 /
+    # 5.14 mm against 4.20 / 5.47 from the zero start; open loop 8.28 / 23.68 against 7.19 /
+    # 11.63). Re-plans always start from the shifted plan.
+    mpc_plan_starts: int | None = 3
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.plan_starts, int) and 0 <= self.plan_starts <= 32):
-            raise ValueError(f"plan_starts = {self.plan_starts!r} must be an integer in [0, 32]")
+        for name in ("plan_starts", "mpc_plan_starts"):
+            v = getattr(self, name)
+            if not ((v is None and name == "mpc_plan_starts")
+                    or (isinstance(v, int) and 0 <= v <= 32)):
+                raise ValueError(f"{name} = {v!r} must be an integer in [0, 32]")
         if self.horizon < 1 or self.max_iterations < 0 or self.mpc_iterations < 0:
             raise ValueError(f"horizon {self.horizon} must be >= 1 and iteration caps >= 0")
         if not self.u_max > 0:
@@ -282,10 +292,13 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
 
 def config_for_mode(cfg: PlannerConfig, mode: str) -> PlannerConfig:
     """The configuration the plans of execution ``mode`` use: in "mpc" the control weight
-    is ``cfg.mpc_control_weight`` (unless None) and the feedback term is not bounded
-    (``max_feedback`` None); open_loop and feedback use ``cfg``."""
+    is ``cfg.mpc_control_weight`` and the first plan's starts ``cfg.mpc_plan_starts`` (each
+    unless None), and the feedback term is not bounded (``max_feedback`` None); open_loop
+    and feedback use ``cfg``."""
     if str(mode) == "mpc":
         cfg = replace(cfg, max_feedback=None)
+        if cfg.mpc_plan_starts is not None:
+            cfg = replace(cfg, plan_starts=cfg.mpc_plan_starts)
         if cfg.mpc_control_weight is not None:
             return with_overrides(cfg, control=cfg.mpc_control_weight)
     return cfg

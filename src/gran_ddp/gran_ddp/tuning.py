@@ -31,10 +31,10 @@ MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
     "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "plan_starts",
-    "rti_pipeline")
+    "mpc_plan_starts", "rti_pipeline")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
 PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
-                 "plan_starts")
+                 "plan_starts", "mpc_plan_starts")
 # ClosedLoopController options (0 / 1 for a flag)
 CONTROLLER_NAMES = ("rti_pipeline",)
 
@@ -75,10 +75,13 @@ def setting_config(setting: dict[str, float]) -> Any:
     planner = {k: setting[k] for k in PLANNER_NAMES if k in setting}
     if "max_feedback" in planner:
         planner["max_feedback"] = planner["max_feedback"] or None  # 0: no bound
-    if "plan_starts" in planner:
-        if planner["plan_starts"] != int(planner["plan_starts"]):
-            raise ValueError(f"plan_starts = {planner['plan_starts']} must be an integer")
-        planner["plan_starts"] = int(planner["plan_starts"])
+    if "plan_starts" in setting:
+        cfg = replace(cfg, mpc_plan_starts=None)  # a swept plan_starts applies to every mode
+    for name in ("plan_starts", "mpc_plan_starts"):
+        if name in planner:
+            if planner[name] != int(planner[name]):
+                raise ValueError(f"{name} = {planner[name]} must be an integer")
+            planner[name] = int(planner[name])
     cfg = replace(cfg, **planner)
     return with_overrides(cfg, **{k: v for k, v in setting.items()
                                   if k not in PLANNER_NAMES + CONTROLLER_NAMES})

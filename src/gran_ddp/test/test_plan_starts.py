@@ -84,3 +84,24 @@ def test_plan_starts_is_validated():
         PlannerConfig(plan_starts=-1)
     with pytest.raises(ValueError, match="plan_starts = 2.5"):
         PlannerConfig(plan_starts=2.5)
+    with pytest.raises(ValueError, match="mpc_plan_starts = 33 must be an integer in"):
+        PlannerConfig(mpc_plan_starts=33)
+
+
+def test_mpc_mode_uses_its_own_starts():
+    from gran_ddp.planner import config_for_mode
+    from gran_ddp.tuning import setting_config
+
+    cfg = PlannerConfig()
+    assert cfg.plan_starts == 0 and cfg.mpc_plan_starts == 3
+    assert config_for_mode(cfg, "mpc").plan_starts == 3
+    assert config_for_mode(cfg, "open_loop").plan_starts == 0
+    assert config_for_mode(cfg, "feedback").plan_starts == 0
+    assert config_for_mode(PlannerConfig(plan_starts=2, mpc_plan_starts=None),
+                           "mpc").plan_starts == 2
+    swept = setting_config({"plan_starts": 1.0})  # a swept plan_starts: every mode
+    assert config_for_mode(swept, "mpc").plan_starts == 1
+    assert config_for_mode(swept, "open_loop").plan_starts == 1
+    assert config_for_mode(setting_config({"mpc_plan_starts": 0.0}), "mpc").plan_starts == 0
+    with pytest.raises(ValueError, match="plan_starts = 1.5 must be an integer"):
+        setting_config({"plan_starts": 1.5})
