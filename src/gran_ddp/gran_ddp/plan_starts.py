@@ -2,8 +2,9 @@
 
 iLQR is a local method: from the zero command it finds the nearest local minimum of the
 shape cost, and on some targets a push in the other direction first, or a stop, leads to a
-much lower one (tuning targets, first MPC plan: tune_push_pos cost 21.9 from zero, 10.8 from
-a "stop" command; tune_reversal 36.7 and 21.9 from a "piecewise" one). The library holds
+much lower one (tuning targets, first MPC plan, `bench/plan_starts.py`: tune_push_pos cost
+21.9 from zero, 9.7 from a "stop" command; tune_reversal 36.7 and 21.9 from a "piecewise"
+one). The library holds
 the dataset's planner-like command families (gran_sim.command_families: piecewise-constant
 pushes, bang-bang switching, stops braked to rest, dither), each braked to rest at the end
 and kept inside the workspace by the families' governor, for a fixed set of seeds, so it is
