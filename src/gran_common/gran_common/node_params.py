@@ -97,15 +97,13 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
     # While the node is built (loading a model, scripting it, compiling Taichi) a Ctrl-C ends
     # the process at once (`_exit_interrupted`): raised as a KeyboardInterrupt inside library
     # code it was swallowed or left a half-imported module behind (exit 1 with a traceback) or
-    # a hung process (tests/test_fuzz_nodes.py). Once the node is built it is remembered as
-    # well as raised, and the normal clean-up runs.
-    interrupted: list[int] = []
+    # a hung process (tests/test_fuzz_nodes.py). Once the node is built it is raised, and the
+    # normal clean-up runs.
     started = threading.Event()
 
     def on_sigint(signum: int, frame: Any) -> None:
         if not started.is_set():
             _exit_interrupted(prog)
-        interrupted.append(signum)
         raise KeyboardInterrupt
 
     if threading.current_thread() is threading.main_thread():
@@ -121,8 +119,6 @@ def spin_node(make_node: Any, prog: str, errors: tuple[type[BaseException], ...]
     try:
         node = make_node()
         started.set()
-        if interrupted:
-            raise KeyboardInterrupt
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
