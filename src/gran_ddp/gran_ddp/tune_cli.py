@@ -4,10 +4,13 @@
       --grid control=0.1,0.03,0.01 --modes open_loop feedback mpc --out results/tuning
 
 Every (setting, target, mode) is one closed loop of simulator, projection and planner core
-(gran_ddp.inprocess_loop, no ROS) in a pool of --workers processes; OUT/tuning.json and
-OUT/tuning.md hold every run and the median / worst A-D per setting and mode
-(gran_ddp.tuning). Only targets whose recorded split is "tuning" are accepted. Exit status 0
-done, 2 bad input.
+(gran_ddp.inprocess_loop, no ROS), a task of the engine (--engine local: a pool of --workers
+processes; --engine ray: a private Ray instance of --workers CPUs, or the cluster at
+--address). OUT/tuning.json and OUT/tuning.md hold every run and the median / worst A-D per
+setting and mode (gran_ddp.tuning). Each finished run is kept in OUT/runs/ as it ends, so the
+same command after an interruption runs only the missing ones. Only targets whose recorded
+split is "tuning" are accepted. Exit status 0 done, 1 the engine failed (a task whose worker
+died too often, Ray not reachable), 2 bad input.
 """
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from gran_common.engine import add_engine_arguments
     from gran_ddp.tuning import MODES, WEIGHT_NAMES
 
     p = argparse.ArgumentParser(prog="tune", description=__doc__,
@@ -31,13 +35,16 @@ def build_parser() -> argparse.ArgumentParser:
                         " the sweep is their product (none: the defaults only)")
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--out", required=True, help="directory for tuning.json and tuning.md")
-    p.add_argument("--workers", type=int, default=2, help="worker processes")
+    add_engine_arguments(p, workers_help="runs at the same time: local worker processes or "
+                         "the CPUs of a private Ray instance (default 2)")
+    p.set_defaults(workers=2)
     p.add_argument("--threads", type=int, default=1, help="torch / Taichi threads per worker")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from gran_common.engine import EngineError, engine_from_args
     from gran_common.threads import apply_thread_policy
     from gran_ddp.targets import TargetError
     from gran_ddp.tuning import parse_grid, run_sweep
@@ -45,11 +52,26 @@ def main(argv: list[str] | None = None) -> int:
     apply_thread_policy(args.threads)
     try:
         grid = parse_grid(args.grid)
+        if args.workers < 1:
+            raise ValueError(f"--workers {args.workers} must be >= 1")
+        engine = engine_from_args(args)
+    except ValueError as err:
+        print(f"tune: {err}", file=sys.stderr)
+        return 2
+    except EngineError as err:
+        print(f"tune: {err}", file=sys.stderr)
+        return 1
+    try:
         data = run_sweep(args.model, args.targets, grid, args.modes, args.out,
-                         workers=args.workers, threads=args.threads)
+                         workers=args.workers, threads=args.threads, engine=engine)
     except (ValueError, TargetError) as err:
         print(f"tune: {err}", file=sys.stderr)
         return 2
+    except EngineError as err:
+        print(f"tune: {err}", file=sys.stderr)
+        return 1
+    finally:
+        engine.close()
     print(f"tune: {len(data['runs'])} runs -> {args.out}/tuning.json")
     return 0
 

@@ -8,24 +8,34 @@ OUT/tuning.json (every run, and per setting and mode the median / worst A-D, the
 final box speed and the share of targets where the mode is no worse than open loop) and
 OUT/tuning.md. Evaluation targets are refused (``split`` "eval" in their meta): a sweep that
 looked at them would tune on the test set.
+
+The runs are tasks of a :mod:`gran_common.engine` engine (``--engine local`` process pool,
+whose dead workers' tasks run again, or ``--engine ray``, on a private instance or a
+cluster); each worker process loads the model once. Every finished run is written at once
+to ``OUT/runs/<key>.json`` (atomic replace), so an interrupted sweep loses only the runs in
+flight: the same command again runs only the missing ones. ``OUT/runs/sweep.json`` records
+the model's content hash, and a resumed sweep with another model is refused (runs of two
+models never mix in one summary). A resume assumes the same planner code.
 """
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gran_common.engine import LocalEngine, TaskEngine
 from gran_ddp.costs import CostWeights
 from gran_ddp.targets import TargetError, expand_target_items, load_target
 
-__all__ = ["markdown", "parse_grid", "run_sweep", "setting_config", "summarise"]
+__all__ = ["markdown", "model_hash", "parse_grid", "run_key", "run_sweep", "setting_config",
+           "summarise"]
 
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
@@ -98,32 +108,54 @@ def controller_options(setting: dict[str, float]) -> dict[str, Any]:
     return out
 
 
-_MODEL: Any = None
+_MODELS: dict[str, Any] = {}  # model directory -> loaded model, per worker process
 
 
-def _worker_init(model_dir: str, threads: int, parent_pid: int) -> None:
-    global _MODEL
-    from gran_common.process import die_with_parent
-    from gran_common.threads import apply_thread_policy
-    from gran_model.model_io import load_model
+def _model(model_dir: str, threads: int) -> Any:
+    """The model of `model_dir`, loaded once per process (with the sweep's thread policy)."""
+    if model_dir not in _MODELS:
+        from gran_common.threads import apply_thread_policy
+        from gran_model.model_io import load_model
 
-    die_with_parent(parent_pid)  # a killed sweep leaves no worker behind
-    apply_thread_policy(threads)
-    _MODEL = load_model(model_dir)
+        apply_thread_policy(threads)
+        _MODELS[model_dir] = load_model(model_dir)
+    return _MODELS[model_dir]
 
 
-def _run_one(task: tuple[dict[str, float], str, str, int]) -> dict[str, Any]:
+def _run_one(task: tuple[str, dict[str, float], str, str, int]) -> dict[str, Any]:
+    """One (setting, target, mode) closed loop; a failed run is returned as its error."""
     from gran_ddp.inprocess_loop import run_closed_loop
 
-    setting, target_file, mode, threads = task
-    cfg = setting_config(setting)
+    model_dir, setting, target_file, mode, threads = task
     try:
-        res = run_closed_loop(_MODEL, target_file, cfg, mode, threads=threads,
-                              controller=controller_options(setting))
+        cfg = setting_config(setting)
+        res = run_closed_loop(_model(model_dir, threads), target_file, cfg, mode,
+                              threads=threads, controller=controller_options(setting))
     except Exception as err:  # noqa: BLE001 - a failed run is a result of the sweep
         return {"setting": setting, "target": Path(target_file).stem, "mode": mode,
                 "error": f"{type(err).__name__}: {err}"}
     return {"setting": setting, **res.summary()}
+
+
+def run_key(setting: dict[str, float], target_file: str | Path, mode: str) -> str:
+    """File stem of a run in OUT/runs: a hash of its setting, target file name and mode."""
+    text = json.dumps([setting, Path(target_file).name, mode], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def model_hash(model_dir: str | Path) -> str:
+    """SHA-256 of the model's weights file (model.pt), the identity a resume checks."""
+    h = hashlib.sha256()
+    with open(Path(model_dir) / "model.pt", "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
 
 
 def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -178,8 +210,12 @@ def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]]) -> str:
 
 def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[dict[str, float]],
               modes: Sequence[str], out: str | Path, workers: int = 2,
-              threads: int = 1) -> dict[str, Any]:
-    """Run the sweep (see module docstring); returns the written tuning.json content."""
+              threads: int = 1, engine: TaskEngine | None = None) -> dict[str, Any]:
+    """Run the sweep (see module docstring); returns the written tuning.json content.
+
+    ``engine``: where the runs go (None: a LocalEngine of ``workers`` processes, closed at
+    the end; a given engine is left open). ``threads``: torch / Taichi threads per run.
+    """
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise ValueError(f"modes {list(modes)} must be values of {list(MODES)}")
@@ -194,23 +230,51 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
         if split != "tuning":
             raise TargetError(f"target {f} has split {split!r}; tune only on 'tuning' "
                               "targets (gran_ddp.target_suite)")
-    tasks = [(s, str(f), m, threads) for s in grid for f in files for m in modes]
+    for setting in grid:  # a bad setting fails here, before any run
+        setting_config(setting)
+        controller_options(setting)
+    tasks = [(str(model_dir), s, str(f), m, threads) for s in grid for f in files
+             for m in modes]
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    runs: list[dict[str, Any]] = []
-    import multiprocessing as mp
-
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init,
-                             initargs=(str(model_dir), threads, os.getpid())) as pool:
-        for r in pool.map(_run_one, tasks):
-            runs.append(r)
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    identity = {"model": str(model_dir), "model_sha256": model_hash(model_dir)}
+    sweep_file = runs_dir / "sweep.json"
+    if sweep_file.exists():
+        before = json.loads(sweep_file.read_text())
+        if before.get("model_sha256") != identity["model_sha256"]:
+            raise ValueError(f"{out} holds runs of another model ({before.get('model')!r}, "
+                             f"sha256 {str(before.get('model_sha256'))[:12]}); give a new --out "
+                             f"for {str(model_dir)!r}")
+    else:
+        _write_json(sweep_file, identity)
+    done: dict[int, dict[str, Any]] = {}
+    for i, (_, s, f, m, _) in enumerate(tasks):
+        path = runs_dir / f"{run_key(s, f, m)}.json"
+        if path.exists():
+            done[i] = json.loads(path.read_text())
+    todo = [i for i in range(len(tasks)) if i not in done]
+    if done:
+        print(f"tune: {len(done)} of {len(tasks)} runs already in {runs_dir}, running "
+              f"{len(todo)}", flush=True)
+    own = engine is None
+    if own:
+        engine = LocalEngine(workers)
+    try:
+        for j, r in engine.map_unordered(_run_one, [tasks[i] for i in todo]):
+            i = todo[j]
+            _, s, f, m, _ = tasks[i]
+            if "error" not in r:  # a failed run is reported, and tried again on a resume
+                _write_json(runs_dir / f"{run_key(s, f, m)}.json", r)
+            done[i] = r
             print(json.dumps(r), flush=True)
+    finally:
+        if own:
+            engine.close()
+    runs = [done[i] for i in range(len(tasks))]
     summary = summarise(runs)
     data = {"model": str(model_dir), "targets": [str(f) for f in files],
             "grid": grid, "modes": list(modes), "summary": summary, "runs": runs}
-    tmp = out / "tuning.json.tmp"
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, out / "tuning.json")
+    _write_json(out / "tuning.json", data)
     (out / "tuning.md").write_text(markdown(summary, runs))
     return data

@@ -181,3 +181,71 @@ def test_control_weight_schedule_over_the_remaining_horizon():
     with pytest.raises(ValueError, match="control_final = 0.0 must be finite and > 0"):
         PlannerConfig(control_final=0.0)
     assert setting_config({"control_final": 0.01}).control_final == 0.01
+
+
+class _Recording:
+    """Engine stand-in: runs the tasks in this process and records them; with `stop_after`
+    it raises KeyboardInterrupt after that many results (an interrupted sweep)."""
+
+    def __init__(self, stop_after: int | None = None) -> None:
+        self.tasks: list = []
+        self.stop_after = stop_after
+
+    def map_unordered(self, fn, items):
+        for i, item in enumerate(items):
+            if self.stop_after is not None and i == self.stop_after:
+                raise KeyboardInterrupt
+            self.tasks.append(item)
+            yield i, fn(item)
+
+    def close(self) -> None:
+        pass
+
+
+def test_sweep_keeps_finished_runs_and_resumes_only_the_missing(setup, tmp_path):
+    """A real 2-process pool makes the sweep; runs are on disk as they end; an interrupted
+    sweep keeps its finished runs; the same call again runs only the missing ones and gives
+    the same file; another model in the same OUT is refused."""
+    import shutil
+
+    from gran_ddp.tuning import run_key, run_sweep
+
+    grid = [{"control": 0.1}, {"control": 0.01}]
+    out = tmp_path / "sweep"
+    full = run_sweep(setup / "model", [setup / "suite"], grid, ["open_loop"], out, workers=2)
+    assert all("error" not in r for r in full["runs"])
+    keys = [run_key(s, "tune_tiny.npz", "open_loop") for s in grid]
+    assert sorted(p.stem for p in (out / "runs").glob("*.json")) == sorted(keys + ["sweep"])
+
+    # interrupted after its first run: that run is kept, the second is not written
+    part = tmp_path / "part"
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(setup / "model", [setup / "suite"], grid, ["open_loop"], part,
+                  engine=_Recording(stop_after=1))
+    assert (part / "runs" / f"{keys[0]}.json").exists()
+    assert not (part / "runs" / f"{keys[1]}.json").exists()
+    assert not (part / "tuning.json").exists()
+    again = _Recording()
+    resumed = run_sweep(setup / "model", [setup / "suite"], grid, ["open_loop"], part,
+                        engine=again)
+    assert [t[1] for t in again.tasks] == [grid[1]]  # only the missing run
+    assert resumed["summary"] == full["summary"]  # deterministic closed loops
+    assert [r["A_D_mm"] for r in resumed["runs"]] == [r["A_D_mm"] for r in full["runs"]]
+
+    other = tmp_path / "other_model"
+    shutil.copytree(setup / "model", other)
+    with open(other / "model.pt", "ab") as fh:
+        fh.write(b"\0")
+    with pytest.raises(ValueError, match="holds runs of another model"):
+        run_sweep(other, [setup / "suite"], grid, ["open_loop"], part, engine=_Recording())
+
+
+def test_tune_cli_bad_engine_options(setup, tmp_path, capsys):
+    from gran_ddp.tune_cli import main
+
+    args = ["--model", str(setup / "model"), "--targets", str(setup / "suite"),
+            "--out", str(tmp_path)]
+    assert main(args + ["--workers", "0"]) == 2
+    assert "--workers 0 must be >= 1" in capsys.readouterr().err
+    assert main(args + ["--address", "127.0.0.1:6379"]) == 2
+    assert "only used with --engine ray" in capsys.readouterr().err
