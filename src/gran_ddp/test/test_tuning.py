@@ -249,3 +249,23 @@ def test_tune_cli_bad_engine_options(setup, tmp_path, capsys):
     assert "--workers 0 must be >= 1" in capsys.readouterr().err
     assert main(args + ["--address", "127.0.0.1:6379"]) == 2
     assert "only used with --engine ray" in capsys.readouterr().err
+
+
+def test_sweep_on_a_private_ray_instance_equals_the_local_one(setup, tmp_path):
+    """The same sweep as Ray tasks (a private loopback instance of 1 CPU) gives the same runs
+    as the in-process engine, bit for bit."""
+    pytest.importorskip("ray")
+    from gran_common.engine import LocalEngine, RayEngine
+    from gran_ddp.tuning import run_sweep
+
+    grid = [{"control": 0.1}]
+    local = run_sweep(setup / "model", [setup / "suite"], grid, ["open_loop"],
+                      tmp_path / "local", engine=LocalEngine(1))
+    engine = RayEngine(num_cpus=1)
+    try:
+        on_ray = run_sweep(setup / "model", [setup / "suite"], grid, ["open_loop"],
+                           tmp_path / "ray", engine=engine)
+    finally:
+        engine.close()
+    strip = lambda runs: [{k: v for k, v in r.items() if k != "seconds"} for r in runs]  # noqa: E731
+    assert strip(on_ray["runs"]) == strip(local["runs"])
