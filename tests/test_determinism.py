@@ -39,6 +39,8 @@ def _run(out: Path, extra: list[str]) -> tuple[np.ndarray, np.ndarray, dict]:
                           *extra],
                          capture_output=True, text=True, env=node_env(), timeout=900)
     assert res.returncode == 0, f"{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    # the driver's own options (--ddp-param NAME:=V) are not handed to rcl as remap rules
+    assert "remap rule" not in res.stderr, res.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     cmds, last_cloud, plans = [], None, []
     for topic, _, _, msg in read_messages(out / "bag"):

@@ -18,7 +18,8 @@ nothing depends on timing. On an exact model (x_pred = X_{k+1}) the pipelined co
 the unpipelined ones (``rti_pipeline=False``: the whole tick from the measured state, after
 it arrives). On the tuning targets both were alike (median / worst A-D 3.76 / 5.52 mm
 pipelined, 3.75 / 5.30 unpipelined, results/tuning/rti_pipeline); in the node graph the
-pipelined state -> plan latency was 49 ms against 137 ms (README, Benchmarks).
+pipelined state -> plan latency was 82.5 ms against 150.5 ms on the host of 21 Dec (49 against
+137 ms on that of 15 Dec; README, gran_ddp).
 """
 from __future__ import annotations
 

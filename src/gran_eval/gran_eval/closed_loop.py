@@ -314,7 +314,9 @@ def _drive(args, procs, summary, t_start) -> int:
     from gran_common import topics
     from gran_common.conversions import qos
 
-    rclpy.init()
+    # not sys.argv: rcl would read this driver's own options, e.g. `--ddp-param NAME:=V`, as
+    # (deprecated) remap rules of the driver node
+    rclpy.init(args=["closed_loop"])
     node = rclpy.create_node("closed_loop_driver")
     states: dict[int, BoxState] = {}
     commands: dict[int, BoxCommand] = {}
