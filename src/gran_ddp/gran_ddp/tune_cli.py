@@ -55,23 +55,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers} must be >= 1")
         engine = engine_from_args(args)
-    except ValueError as err:
-        print(f"tune: {err}", file=sys.stderr)
-        return 2
-    except EngineError as err:
-        print(f"tune: {err}", file=sys.stderr)
-        return 1
-    try:
-        data = run_sweep(args.model, args.targets, grid, args.modes, args.out,
-                         workers=args.workers, threads=args.threads, engine=engine)
+        try:
+            data = run_sweep(args.model, args.targets, grid, args.modes, args.out,
+                             workers=args.workers, threads=args.threads, engine=engine)
+        finally:
+            engine.close()
     except (ValueError, TargetError) as err:
         print(f"tune: {err}", file=sys.stderr)
         return 2
     except EngineError as err:
         print(f"tune: {err}", file=sys.stderr)
         return 1
-    finally:
-        engine.close()
     print(f"tune: {len(data['runs'])} runs -> {args.out}/tuning.json")
     return 0
 
