@@ -52,19 +52,29 @@ def test_ctrl_c_in_swallowing_import_code_ends_the_process():
 
 
 def test_previous_handler_is_restored_after_main_returns():
+    """The caller's own disposition comes back, whichever it was: Python's default handler
+    (KeyboardInterrupt), or SIG_IGN (inherited by a process started in the background of a
+    non-interactive shell, e.g. `nohup ... &`; the test sets both explicitly, so it does not
+    depend on how pytest itself was started)."""
     res = run_child("""
         @quiet_interrupt("prog")
         def main():
             return 0
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         main()
         try:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.5)
         except KeyboardInterrupt:
             print("caller's handler", flush=True)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        main()
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)
+        print("still ignored", flush=True)
     """)
-    assert res.returncode == 0 and "caller's handler" in res.stdout, (res.returncode,
-                                                                       res.stdout, res.stderr)
+    assert res.returncode == 0 and res.stdout.split() == [
+        "caller's", "handler", "still", "ignored"], (res.returncode, res.stdout, res.stderr)
 
 
 @pytest.mark.parametrize("phase", ["building", "spinning"])
