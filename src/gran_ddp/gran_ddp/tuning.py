@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import fields, replace
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from gran_common.engine import LocalEngine, TaskEngine
+from gran_common.files import write_json_atomic
 from gran_ddp.costs import CostWeights
 from gran_ddp.targets import TargetError, expand_target_items, load_target
 
@@ -152,12 +152,6 @@ def model_hash(model_dir: str | Path) -> str:
     return h.hexdigest()
 
 
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
-
-
 def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (setting, mode): runs ok, median / worst A-D [mm], max final box speed [m/s],
     and the share of targets with A-D no worse than open loop of the same setting."""
@@ -247,7 +241,7 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
                              f"sha256 {str(before.get('model_sha256'))[:12]}); give a new --out "
                              f"for {str(model_dir)!r}")
     else:
-        _write_json(sweep_file, identity)
+        write_json_atomic(sweep_file, identity)
     done: dict[int, dict[str, Any]] = {}
     for i, (_, s, f, m, _) in enumerate(tasks):
         path = runs_dir / f"{run_key(s, f, m)}.json"
@@ -265,7 +259,7 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
             i = todo[j]
             _, s, f, m, _ = tasks[i]
             if "error" not in r:  # a failed run is reported, and tried again on a resume
-                _write_json(runs_dir / f"{run_key(s, f, m)}.json", r)
+                write_json_atomic(runs_dir / f"{run_key(s, f, m)}.json", r)
             done[i] = r
             print(json.dumps(r), flush=True)
     finally:
@@ -275,6 +269,6 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
     summary = summarise(runs)
     data = {"model": str(model_dir), "targets": [str(f) for f in files],
             "grid": grid, "modes": list(modes), "summary": summary, "runs": runs}
-    _write_json(out / "tuning.json", data)
+    write_json_atomic(out / "tuning.json", data)
     (out / "tuning.md").write_text(markdown(summary, runs))
     return data

@@ -36,6 +36,7 @@ import numpy as np
 
 from gran_common import topics
 from gran_common.bagio import read_messages
+from gran_common.files import write_json_atomic
 from gran_eval import metrics
 
 FORMAT = "gran_eval.settle/1"
@@ -227,9 +228,7 @@ def settle_suite(suite_dir: str | Path, hold_frames: int = HOLD_FRAMES, u_max: f
         except (SettleError, OSError, ValueError) as err:
             row["settle_error"] = str(err)
             log(f"settle: {row['case']}: {err}")
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
+    write_json_atomic(path, doc)
     return doc
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from gran_common.engine import EngineError, add_engine_arguments, engine_from_args
+from gran_common.files import write_json_atomic
 
 MODES = ("open_loop", "feedback", "mpc")
 RESULTS_FILE = "suite_results.json"
@@ -154,9 +155,7 @@ def run_case(case: SuiteCase) -> dict[str, Any]:
     if settle_rc not in (None, 0):
         summary["settle_error"] = (f"settle exited with {settle_rc}; see "
                                    f"{run_dir / 'suite_case.log'}")
-    tmp = summary_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, summary_path)
+    write_json_atomic(summary_path, summary)
     return _case_result(case, summary)
 
 
@@ -169,11 +168,7 @@ def write_results(out: Path, header: dict[str, Any], cases: list[SuiteCase],
     doc = {**header, "num_cases": len(cases), "num_done": len(results),
            "num_success": sum(bool(r.get("success")) for r in results.values()),
            "cases": rows}
-    path = out / RESULTS_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(out / RESULTS_FILE, doc)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,6 +28,7 @@ import numpy as np
 
 from gran_common.bagio import BagError, EpisodeData, is_complete, write_episode
 from gran_common.engine import LocalEngine, TaskEngine
+from gran_common.files import write_json_atomic
 
 from .config import SimConfig
 from .design import EpisodeSpec
@@ -131,11 +132,7 @@ def write_manifest(out: Path, design: str, cfg: SimConfig, specs: Sequence[Episo
                            "box_command": "/gran/box_command",
                            "episode_info": "/gran/episode_info", "walls": "/gran/walls"},
                 "episodes": episodes, **(extra or {})}
-    path = out / "manifest.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(out / "manifest.json", manifest)
 
 
 def check_compatible(out: Path, cfg: SimConfig, design: str) -> None:
