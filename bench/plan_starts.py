@@ -22,9 +22,11 @@ import numpy as np
 
 def b_minus_c_mm(model, system, target, X_final: np.ndarray) -> float:
     """RMSE [mm] between the target cloud and the reconstruction of the final state."""
+    from gran_eval.metrics import rmse
+
     z, _ = system.layout.unstack(X_final)
     pred = np.asarray(model.pca.reconstruct(np.asarray(z[-1])))
-    return float(np.sqrt(np.mean(np.sum((pred - target.positions) ** 2, -1)))) * 1e3
+    return rmse(pred, target.positions) * 1e3
 
 
 def main(argv: list[str] | None = None) -> int:
