@@ -44,14 +44,29 @@ def setup(tmp_path_factory):
     return model, target
 
 
-def _children(pid: int) -> set[int]:
-    out = set()
+def _children(pid: int) -> dict[int, str]:
+    """Child pid -> its command line (space-joined; "?" once it is gone)."""
+    out = {}
     for task in Path(f"/proc/{pid}/task").glob("*"):
         try:
-            out |= {int(c) for c in (task / "children").read_text().split()}
+            kids = [int(c) for c in (task / "children").read_text().split()]
         except OSError:
-            pass
+            continue
+        for kid in kids:
+            try:
+                cmd = Path(f"/proc/{kid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                cmd = "?"
+            out[kid] = cmd.strip() or "?"
     return out
+
+
+def _node_children(kids: dict[int, str]) -> dict[int, str]:
+    """The node children (recorder, simulator, model, planner) among `kids`: `ros2 run PKG
+    EXE`, or the package executable itself where `ros2 run` exec'd it (a child caught before
+    its exec still shows closed_loop's own command line, which is not a node)."""
+    node = re.compile(r"ros2 run gran_\w+ \w+|/lib/gran_\w+/(?!closed_loop )\w+ ")
+    return {pid: cmd for pid, cmd in kids.items() if node.search(cmd)}
 
 
 def _alive(pid: int) -> bool:
@@ -73,12 +88,14 @@ def _start(setup, out: Path, *extra: str) -> subprocess.Popen:
         env=node_env(), start_new_session=True)
 
 
-def _wait_for_episode(proc, out: Path, timeout=240.0) -> set[int]:
-    """Children pids once the episode runs (frame FAULT_AT reached)."""
+def _wait_for_episode(proc, out: Path, timeout=240.0) -> dict[int, str]:
+    """Every child seen (pid -> command line) once the episode runs (frame FAULT_AT)."""
     deadline = time.monotonic() + timeout
-    kids: set[int] = set()
+    kids: dict[int, str] = {}
     while time.monotonic() < deadline and proc.poll() is None:
-        kids |= _children(proc.pid)
+        for pid, cmd in _children(proc.pid).items():
+            if cmd != "?" or pid not in kids:  # the latest: a child execs after the fork
+                kids[pid] = cmd
         err = (out.parent / f"{out.name}.err").read_text()
         done = [int(n) for n in re.findall(rf"(\d+)/{STEPS + 5} \[", err)]
         if done and max(done) >= FAULT_AT:
@@ -88,11 +105,11 @@ def _wait_for_episode(proc, out: Path, timeout=240.0) -> set[int]:
                          f"{FAULT_AT}: {(out.parent / f'{out.name}.err').read_text()[-2000:]}")
 
 
-def _check(out: Path, kids: set[int], rc: int, expect_success: bool) -> dict:
+def _check(out: Path, kids: dict[int, str], rc: int, expect_success: bool) -> dict:
     deadline = time.monotonic() + 30
     while any(_alive(k) for k in kids) and time.monotonic() < deadline:
         time.sleep(0.2)
-    orphans = [k for k in kids if _alive(k)]
+    orphans = {k: cmd for k, cmd in kids.items() if _alive(k)}
     for k in orphans:
         os.kill(k, signal.SIGKILL)
     assert not orphans, f"children outlived closed_loop: {orphans}"
@@ -123,7 +140,9 @@ def test_sigkill_of_closed_loop_itself(setup, tmp_path):
     out = tmp_path / "run"
     proc = _start(setup, out)
     kids = _wait_for_episode(proc, out)
-    assert len(kids) == 4, kids
+    # the recorder, simulator, model and planner; a short-lived helper process (seen once
+    # in a CI run as a fifth child) is not one of them, but must be gone as well (_check)
+    assert len(_node_children(kids)) == 4, kids
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
     s = _check(out, kids, proc.returncode, expect_success=False)

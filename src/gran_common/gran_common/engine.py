@@ -9,10 +9,12 @@ again after a crash finds its finished outputs and a half-written output never l
 Engines:
 - "local" (default): `workers` == 1 runs the tasks in this process; more use a `spawn`
   process pool (Taichi and ROS runtimes must not be forked). A task whose worker process
-  dies (a segfault in a native library, the OOM killer) is run again in a fresh pool, up
-  to `max_retries` times, as Ray does; an exception raised by `fn` is re-raised. (A
-  multiprocessing.Pool would wait forever for the lost task: a 420-episode dataset hung
-  at 404 when two Taichi workers segfaulted, 21 Dec 2026.)
+  dies (a segfault in a native library, the OOM killer) is run again in a fresh process,
+  up to `max_retries` times, as Ray does (each worker has its own single-process pool, so
+  a death is charged to the task that caused it, never to one that ran beside it); an
+  exception raised by `fn` is re-raised. (A multiprocessing.Pool would wait forever for
+  the lost task: a 420-episode dataset hung at 404 when two Taichi workers segfaulted,
+  21 Dec 2026.)
 - "ray": Ray tasks. Without an address a private single-node Ray instance is started for
   this process only: `num_cpus` fixed, no dashboard, every socket on 127.0.0.1, a private
   temporary directory under /tmp (so concurrent runs never share a session) and random free
@@ -33,7 +35,7 @@ import shutil
 import socket
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
@@ -82,8 +84,9 @@ def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
 
 
 class LocalEngine(TaskEngine):
-    """In-process (workers == 1) or a `spawn` process pool of `workers` processes; a task
-    whose worker died is retried up to `max_retries` times in a fresh pool."""
+    """In-process (workers == 1) or `workers` `spawn` worker processes, each in its own
+    single-worker pool; a task whose worker died is retried up to `max_retries` times in a
+    fresh process, and a task that kills its worker more often fails with EngineError."""
 
     name = "local"
 
@@ -106,46 +109,55 @@ class LocalEngine(TaskEngine):
             for i, item in enumerate(items):
                 yield i, fn(item)
             return
+        # One single-worker pool per slot, each running one task at a time: a worker that
+        # dies takes down only its own pool, and the death is charged to the one task it
+        # ran (one shared pool loses every running task with it, and a retry could then
+        # blame a task that was only running beside the crashing one).
         ctx = mp.get_context("spawn")
-        pending = set(range(len(items)))
-        deaths = dict.fromkeys(pending, 0)
-        while pending:
-            # the workers die with this process, also when it is killed (gran_common.process)
-            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)),
-                                       mp_context=ctx, initializer=die_with_parent,
-                                       initargs=(os.getpid(),))
-            broken = finished = False
-            try:
-                futures = {pool.submit(fn, items[i]): i for i in sorted(pending)}
-                for fut in as_completed(futures):
-                    i = futures[fut]
+        queue = list(range(len(items)))  # waiting task indices, run in index order
+        deaths = dict.fromkeys(queue, 0)
+        idle: list[ProcessPoolExecutor] = []
+        running: dict[Future, tuple[int, ProcessPoolExecutor]] = {}
+        finished = False
+        try:
+            for _ in range(min(self.workers, len(items))):
+                idle.append(self._new_pool(ctx))
+            while queue or running:
+                while queue and idle:
+                    i = queue.pop(0)
+                    pool = idle.pop()
+                    running[pool.submit(fn, items[i])] = (i, pool)
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=lambda f: running[f][0]):
+                    i, pool = running.pop(fut)
                     try:
                         result = fut.result()
                     except BrokenProcessPool:
-                        # a worker died: the pool's unfinished tasks are lost with it (which
-                        # one crashed is unknown), so each of them counts one death
-                        broken = True
-                        break
-                    pending.discard(i)
+                        # this task's worker died (a segfault, the OOM killer, os._exit)
+                        pool.shutdown(wait=False, cancel_futures=True)
+                        deaths[i] += 1
+                        if deaths[i] > self.max_retries:
+                            raise EngineError(
+                                f"task {i} killed its worker process {deaths[i]} times "
+                                f"(max_retries = {self.max_retries})") from None
+                        queue.insert(0, i)  # run again first, in a fresh process
+                        idle.append(self._new_pool(ctx))
+                        continue
+                    idle.append(pool)
                     yield i, result
-                if broken:  # results that were ready when the pool broke are kept
-                    for fut, i in futures.items():
-                        if (i in pending and fut.done() and not fut.cancelled()
-                                and fut.exception() is None):
-                            pending.discard(i)
-                            yield i, fut.result()
-                finished = True
-            finally:
+            finished = True
+        finally:
+            pools = idle + [pool for _, pool in running.values()]
+            for pool in pools:
                 if not finished:  # interrupted, a task raised, or the caller stopped early:
                     _terminate_workers(pool)  # do not leave tasks running
-                pool.shutdown(wait=finished and not broken, cancel_futures=True)
-            if broken:
-                for i in sorted(pending):
-                    deaths[i] += 1
-                    if deaths[i] > self.max_retries:
-                        raise EngineError(
-                            f"task {i} was unfinished in {deaths[i]} process pools whose "
-                            f"worker died (max_retries = {self.max_retries})")
+                pool.shutdown(wait=finished, cancel_futures=True)
+
+    @staticmethod
+    def _new_pool(ctx: Any) -> ProcessPoolExecutor:
+        # the worker dies with this process, also when it is killed (gran_common.process)
+        return ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=die_with_parent,
+                                   initargs=(os.getpid(),))
 
 
 def _terminate_workers(pool: ProcessPoolExecutor) -> None:

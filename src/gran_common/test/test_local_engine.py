@@ -6,6 +6,7 @@ task itself is re-raised as itself and not retried."""
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -15,8 +16,12 @@ from gran_common.engine import EngineError, LocalEngine
 
 def _square_or_die(arg: tuple[str, int, str]) -> int:
     """value**2; mode "once": the first attempt of value 2 kills its worker process;
-    "always": every attempt of value 2 does; "raise": value 2 raises ValueError."""
+    "always": every attempt of value 2 does; "raise": value 2 raises ValueError. Value 1
+    records each attempt and takes 1 s, so that it is running when value 2 dies."""
     marker_dir, value, mode = arg
+    if value == 1:
+        (Path(marker_dir) / f"neighbour_{os.getpid()}_{time.monotonic_ns()}").touch()
+        time.sleep(1.0)
     if value == 2:
         marker = Path(marker_dir) / f"attempt_{os.getpid()}"
         attempts = len(list(Path(marker_dir).glob("attempt_*")))
@@ -34,12 +39,15 @@ def test_dead_worker_task_is_rerun(tmp_path):
     assert sorted(i for i, _ in out) == list(range(6)), out  # every index exactly once
     assert dict(out) == {i: i * i for i in range(6)}
     assert len(list(tmp_path.glob("attempt_*"))) == 2  # crashed once, then succeeded
+    # the task running beside the crash was not lost with it: it ran once
+    assert len(list(tmp_path.glob("neighbour_*"))) == 1
 
 
 def test_task_that_always_kills_its_worker_fails_naming_it(tmp_path):
     items = [(str(tmp_path), v, "always") for v in range(4)]
-    with pytest.raises(EngineError, match=r"task 2 was unfinished in 2 process pools .*"
-                                          r"max_retries = 1"):
+    # task 1 runs beside every death of task 2 and must never be the one blamed
+    with pytest.raises(EngineError, match=r"task 2 killed its worker process 2 times "
+                                          r"\(max_retries = 1\)"):
         list(LocalEngine(2, max_retries=1).map_unordered(_square_or_die, items))
     assert len(list(tmp_path.glob("attempt_*"))) == 2  # the first run and one retry
 
@@ -61,7 +69,6 @@ def test_bad_arguments_name_the_value():
 def _record_pid_and_sleep(arg: tuple[str, int]) -> int:
     marker_dir, value = arg
     (Path(marker_dir) / f"worker_{os.getpid()}").touch()
-    import time
     time.sleep(120)
     return value
 
@@ -74,7 +81,6 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     import subprocess
     import sys
     import textwrap
-    import time
 
     code = textwrap.dedent(f"""
         import sys
