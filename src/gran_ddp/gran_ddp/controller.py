@@ -36,6 +36,46 @@ from gran_ddp.planner import PlannerConfig, config_for_mode, plan
 from gran_ddp.targets import Target
 
 
+def make_executor(cfg: PlannerConfig, mode: str, layout: object, dt: float,
+                  brake_time: float = 0.25, replan_interval: int = 1) -> PlanExecutor:
+    """The PlanExecutor that runs ``cfg``'s plans in execution ``mode``: |u| <= cfg.u_max,
+    the feedback term scaled by cfg.feedback_gain and bounded by the mode's max_feedback
+    (config_for_mode: cfg.max_feedback, none in mpc). The one construction of the deployed
+    execution (this controller, hence ddp_node, and gran_ddp.onpolicy's executions)."""
+    return PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max, u_upper=cfg.u_max,
+                        layout=layout, dt=dt, brake_time=brake_time,
+                        replan_interval=replan_interval, feedback_gain=cfg.feedback_gain,
+                        max_feedback=config_for_mode(cfg, str(ExecutionMode(mode))).max_feedback)
+
+
+def make_box_guard(cfg: PlannerConfig, dt: float) -> BoxGuard:
+    """The box guard of ``cfg``'s hard constraints (terminal speed, workspace if enabled)."""
+    w = cfg.weights
+    return BoxGuard(T=dt, u_max=cfg.u_max,
+                    x_min=w.workspace_min_x if cfg.workspace_constraint else None,
+                    x_max=w.workspace_max_x if cfg.workspace_constraint else None,
+                    terminal_speed=cfg.terminal_speed)
+
+
+def guard_command(guard: BoxGuard, executor: PlanExecutor, cmd: Command, p_prev: float,
+                  p_cur: float, dt: float, remaining: int) -> tuple[Command, str | None]:
+    """``cmd`` projected by ``guard`` from the exact box kinematics of the step's frame: box
+    coordinates p_{k-1}, p_k [m] (gran_model.stacked_state) give b = (p_k + p_{k-1}) / 2 and
+    v = (p_k - p_{k-1}) / T; ``remaining``: commands left including this one. Returns the
+    command (``executor.last_u`` set to what is applied, the previous control of the next
+    step) and the active constraint's name, None if the guard left ``cmd`` unchanged."""
+    res = guard.apply(float(cmd.u[0]), 0.5 * (p_cur + p_prev), (p_cur - p_prev) / dt,
+                      remaining)
+    if not res.changed:
+        return cmd, None
+    u = cmd.u.copy()
+    u[0] = res.a
+    executor.last_u = u.copy()
+    return replace(cmd, u=u, clipped=True, guarded=True,
+                   reason=f"box guard ({res.active}): {float(cmd.u[0]):.3f} -> "
+                          f"{res.a:.3f} m/s^2"), res.active
+
+
 @dataclass
 class ReplanInfo:
     """One MPC re-plan: ``seconds`` of compute (a pipelined RTI: its preparation phase, run
@@ -79,11 +119,8 @@ class ClosedLoopController:
         self.use_guard = box_guard
         self.guard = self._make_guard()
         self.guard_counts: dict[str, int] = {}
-        self.executor = PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max,
-                                     u_upper=cfg.u_max, layout=self.layout, dt=self.dt,
-                                     brake_time=brake_time, replan_interval=replan_interval,
-                                     feedback_gain=cfg.feedback_gain,
-                                     max_feedback=self._max_feedback(mode))
+        self.executor = make_executor(cfg, mode, self.layout, self.dt, brake_time=brake_time,
+                                      replan_interval=replan_interval)
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # the installed or last re-planned result and its start step (MPC warm start)
         self.last_result: tuple[ILQRResult | None, int] = (None, 0)
@@ -96,13 +133,7 @@ class ClosedLoopController:
         self.last_replan: tuple[ILQRResult, int] | None = None
 
     def _make_guard(self) -> BoxGuard | None:
-        if not self.use_guard:
-            return None
-        cfg, w = self.cfg, self.cfg.weights
-        return BoxGuard(T=self.dt, u_max=cfg.u_max,
-                        x_min=w.workspace_min_x if cfg.workspace_constraint else None,
-                        x_max=w.workspace_max_x if cfg.workspace_constraint else None,
-                        terminal_speed=cfg.terminal_speed)
+        return make_box_guard(self.cfg, self.dt) if self.use_guard else None
 
     def _max_feedback(self, mode: str | ExecutionMode | None = None) -> float | None:
         """The feedback bound of ``mode`` (default: the executor's): cfg.max_feedback, none
@@ -265,18 +296,13 @@ class ClosedLoopController:
         step's frame: b = (p_k + p_{k-1}) / 2, v = (p_k - p_{k-1}) / T)."""
         if self.guard is None or cmd.step - 1 not in self.states or cmd.step not in self.states:
             return cmd
-        p1, p0 = self.states[cmd.step][1][0], self.states[cmd.step - 1][1][0]
-        res = self.guard.apply(float(cmd.u[0]), 0.5 * (p1 + p0), (p1 - p0) / self.dt,
-                               self.end_step - cmd.step + 1)
-        if not res.changed:
-            return cmd
-        self.guard_counts[res.active] = self.guard_counts.get(res.active, 0) + 1
-        u = cmd.u.copy()
-        u[0] = res.a
-        self.executor.last_u = u.copy()  # what was applied (MPC's previous control)
-        return replace(cmd, u=u, clipped=True, guarded=True,
-                       reason=f"box guard ({res.active}): {float(cmd.u[0]):.3f} -> "
-                              f"{res.a:.3f} m/s^2")
+        cmd, active = guard_command(self.guard, self.executor, cmd,
+                                    float(self.states[cmd.step - 1][1][0]),
+                                    float(self.states[cmd.step][1][0]), self.dt,
+                                    self.end_step - cmd.step + 1)
+        if active is not None:
+            self.guard_counts[active] = self.guard_counts.get(active, 0) + 1
+        return cmd
 
     def last_velocity(self, before: int) -> float | None:
         """Box x velocity (m/s) from the two newest consecutive known frames < `before`."""

@@ -10,8 +10,11 @@ Round k = 0 .. R, with model M_0 = the given model and M_k = OUT/models/rKK (k >
    with M_k: horizon = the target's controlled steps, so the final frame is the target's;
 2. *execute* each plan in the simulator (gran_sim.solver.Simulator, the target's config,
    width and seed), once per mode: ``open_loop`` (u = U_bar) and ``feedback``
-   (u = U_bar + K (X - X_bar) on the stacked projection of the simulator state, the
-   executor of gran_ddp.execution, clipped to |u| <= u_max); each execution is one task of a
+   (u = U_bar + K (X - X_bar) on the stacked projection of the simulator state), executed
+   as the deployed controller executes them (the executor and box guard that
+   gran_ddp.controller builds: |u| <= u_max, the mode's feedback bound, the hard box
+   constraints on the exact box kinematics; until 21 Dec 2026 the executions had neither
+   the bound nor the guard, and ended up to 0.022 m/s); each execution is one task of a
    gran_common.engine TaskEngine (local pool or Ray) and is written as an episode bag through
    the atomic staging of gran_common.bagio: ``OUT/data/episodes/onpolicy-rKK-<target>-<mode>``
    (ids that no design episode can have: design ids never start with "onpolicy-", and a
@@ -199,13 +202,23 @@ def episode_id(round_index: int, target_name: str, mode: str) -> str:
 
 
 # ---------------------------------------------------------------------------- execution
+def planner_config(horizon: int, u_max: float, max_iterations: int = 20) -> Any:
+    """The PlannerConfig of the loop's plans (defaults but horizon, iteration cap and |u|
+    bound); their executions use its execution settings too."""
+    from gran_ddp.planner import PlannerConfig
+
+    return PlannerConfig(horizon=horizon, max_iterations=max_iterations, u_max=u_max)
+
+
 @dataclass(frozen=True)
 class ExecutionTask:
     """One execution of a plan in the simulator (an engine task; picklable).
 
     episode_dir: bag directory to write; target_file / plan_file: .npz paths; mode: one of
     MODES; pca: the planning model's PCA basis (feedback projects the simulator state with
-    it); history: C; u_max [m/s^2]; info: extra episode info (round, hashes, model id).
+    it); history: C; u_max [m/s^2]; info: extra episode info (round, hashes, model id);
+    threads: Taichi CPU threads; model_dt: the planning model's frame time [s], which the
+    deployed controller's executor and box guard use (None: the simulator's).
     """
 
     episode_dir: str
@@ -217,6 +230,7 @@ class ExecutionTask:
     u_max: float
     info: dict = field(default_factory=dict)
     threads: int = 1
+    model_dt: float | None = None
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> float:
@@ -231,11 +245,15 @@ def _load_plan(path: str | Path) -> dict[str, np.ndarray]:
 
 def simulate_plan(task: ExecutionTask) -> dict[str, np.ndarray]:
     """Run the plan of ``task`` in the simulator: C zero commands (frames 0..C, the target's
-    initial frames), then the plan's N commands in ``task.mode``. Returns the episode arrays
-    (positions [F, n, 2] box frame m, box_pos / box_vel [F, 2], accel [F-1], walls [n_w, 2],
-    feedback [N] the feedback part of each command [m/s^2]). Raises OnPolicyError when the
+    initial frames), then the plan's N commands in ``task.mode``, executed as the deployed
+    controller executes them (gran_ddp.controller: the feedback bound of the mode and the
+    box guard on the exact box kinematics, from the planner configuration the plan was made
+    with). Returns the episode arrays (positions [F, n, 2] box frame m, box_pos / box_vel
+    [F, 2], accel [F-1], walls [n_w, 2], feedback [N] the feedback part of each command
+    [m/s^2], guarded [N] whether the box guard moved it). Raises OnPolicyError when the
     simulator does not reproduce the target's initial frames (another config or seed)."""
-    from gran_ddp.execution import PlanExecutor, StoredPlan
+    from gran_ddp.controller import guard_command, make_box_guard, make_executor
+    from gran_ddp.execution import StoredPlan
     from gran_ddp.inprocess_loop import start_scene
     from gran_model.stacked_state import StackedLayout, box_coordinate
     from gran_sim.solver import wall_points
@@ -254,42 +272,50 @@ def simulate_plan(task: ExecutionTask) -> dict[str, np.ndarray]:
     plan = StoredPlan(U=p["U"], X=p["X"], K=p["K"], start_step=start, K_uprev=K_uprev,
                       u_prev=u_prev)
     layout = StackedLayout(task.pca.num_modes, C)
-    ex = PlanExecutor(task.mode, control_dim=1, u_lower=-task.u_max, u_upper=task.u_max,
-                      layout=layout, dt=dt)
+    pcfg = planner_config(plan.horizon, task.u_max)
+    T = dt if task.model_dt is None else float(task.model_dt)  # as the controller's
+    ex = make_executor(pcfg, task.mode, layout, T)
+    guard = make_box_guard(pcfg, T)
     ex.set_plan(plan)
     accel: list[float] = [0.0] * start
     z_of: dict[int, np.ndarray] = {}
-    fb = []
-    for s in range(start, start + plan.horizon):
+    fb, guarded = [], []
+    end = start + plan.horizon - 1
+    for s in range(start, end + 1):
+        bp = np.stack([frames[j].box_pos for j in range(s - C, s + 1)])
+        bv = np.stack([frames[j].box_vel for j in range(s - C, s + 1)])
+        box = box_coordinate(bp, bv, dt)  # [C+1, 2] frames s-C..s
         X = None
         if task.mode != "open_loop":
             for j in range(s - C, s + 1):
                 if j not in z_of:
                     z_of[j] = task.pca.project(frames[j].positions)
-            bp = np.stack([frames[j].box_pos for j in range(s - C, s + 1)])
-            bv = np.stack([frames[j].box_vel for j in range(s - C, s + 1)])
-            X = layout.stack(np.stack([z_of[j] for j in range(s - C, s + 1)]),
-                             box_coordinate(bp, bv, dt))
+            X = layout.stack(np.stack([z_of[j] for j in range(s - C, s + 1)]), box)
         cmd = ex.command(s, X)
         if cmd.source != "plan":
             raise OnPolicyError(f"target {target.name!r}: step {s} fell back to the safe "
                                 f"command ({cmd.reason})")
+        cmd, _ = guard_command(guard, ex, cmd, float(box[-2, 0]), float(box[-1, 0]), T,
+                               end - s + 1)
         u = float(cmd.u[0])
         fb.append(float(cmd.feedback[0]))
+        guarded.append(cmd.guarded)
         accel.append(u)
         frames.append(sim.step(u))
     return {"positions": np.stack([f.positions for f in frames]),
             "box_pos": np.stack([f.box_pos for f in frames]),
             "box_vel": np.stack([f.box_vel for f in frames]),
             "accel": np.asarray(accel), "walls": wall_points(cfg, float(target.box_width)),
-            "feedback": np.asarray(fb), "config": cfg.to_dict(), "dt": dt}
+            "feedback": np.asarray(fb), "guarded": np.asarray(guarded, dtype=bool),
+            "config": cfg.to_dict(), "dt": dt}
 
 
 def execute_plan(task: ExecutionTask) -> dict[str, Any]:
     """Engine task: simulate (:func:`simulate_plan`), write the episode bag (atomic; a bag
     already complete from an earlier attempt is kept, the simulation being deterministic)
     and return the execution's metrics: A-D [mm] (target vs final frame), final box speed
-    [m/s], box x range [m], peak |u| [m/s^2], peak |feedback| [m/s^2]."""
+    [m/s], box x range [m], peak |u| [m/s^2], peak |feedback| [m/s^2], the number of
+    commands the box guard moved."""
     from gran_common.bagio import BagError, EpisodeData, is_complete, write_episode
 
     target = load_target(task.target_file)
@@ -319,7 +345,8 @@ def execute_plan(task: ExecutionTask) -> dict[str, Any]:
             "box_x_min": float(ep["box_pos"][:, 0].min()),
             "box_x_max": float(ep["box_pos"][:, 0].max()),
             "peak_u": float(np.max(np.abs(ep["accel"][-N:]), initial=0.0)),
-            "peak_feedback": float(np.max(np.abs(ep["feedback"]), initial=0.0))}
+            "peak_feedback": float(np.max(np.abs(ep["feedback"]), initial=0.0)),
+            "guarded_steps": int(np.count_nonzero(ep["guarded"]))}
 
 
 # ---------------------------------------------------------------------------- the loop
@@ -404,18 +431,18 @@ def plan_target(model: Any, target: Target, path: Path, ocfg: OnPolicyConfig
                  ) -> dict[str, Any]:
     """Plan on ``target`` (horizon = its controlled steps) and write the plan .npz (kept on a
     resume: an existing plan file is reused). Returns its summary."""
-    from gran_ddp.planner import PlannerConfig, plan
+    from gran_ddp.planner import plan
 
     if path.is_file():
         p = _load_plan(path)
         return json.loads(str(p["summary_json"]))
-    N = int(len(target.reference_accels))
-    pcfg = PlannerConfig(horizon=N, max_iterations=ocfg.max_iterations, u_max=ocfg.u_max)
+    pcfg = planner_config(int(len(target.reference_accels)), ocfg.u_max, ocfg.max_iterations)
     t0 = time.perf_counter()
     result, system, X_goal = plan(model, target, pcfg)
     wall = time.perf_counter() - t0
     L = system.layout
-    summary = {"target": target.name, "horizon": N, "iterations": int(result.iterations),
+    summary = {"target": target.name, "horizon": pcfg.horizon,
+               "iterations": int(result.iterations),
                "cost": float(result.cost), "termination": str(result.termination),
                "wall_s": wall, "model_id": model.model_id,
                "planned_final_box_speed": float(abs(L.box_velocity(result.X[-1],
@@ -585,7 +612,8 @@ def run_onpolicy(model_dir: str | Path, data: str | Path, targets: Sequence[str 
                              "target_file": str(p.resolve()), "target_sha256": file_sha256(p),
                              "plan_file": str(pf.resolve()), "plan_sha256": file_sha256(pf),
                              "plan_iterations": plans[t.name]["iterations"],
-                             "plan_cost": plans[t.name]["cost"]}, ocfg.threads))
+                             "plan_cost": plans[t.name]["cost"]}, ocfg.threads,
+                            float(model.dt)))
                 say(f"round {k}: {len(tasks)} executions on the {eng.name} engine")
                 t0 = time.perf_counter()
                 results = eng.map(execute_plan, tasks)

@@ -122,7 +122,10 @@ def test_end_to_end_with_an_interrupted_round_resumed(setup):
     assert info["target_split"] == "tuning" and Path(info["plan_file"]).is_file()
     assert info["model_id"] == rows[2]["model_id"] and ep.info["seed"] == 301
     with np.load(info["plan_file"]) as p:
-        np.testing.assert_allclose(ep.accel[-STEPS:], np.clip(p["U"][:, 0], -8, 8))
+        # open loop: the plan's commands, except where the box guard moved one (as in the
+        # deployed controller; here the last, to end at rest), and each move is counted
+        moved = ~np.isclose(ep.accel[-STEPS:], np.clip(p["U"][:, 0], -8, 8), rtol=1e-7)
+    assert np.count_nonzero(moved) == rows[2]["executions"][0]["guarded_steps"] <= 3, moved
     cfg = SimConfig.from_dict(ep.info["config"])
     again = run_episodes(cfg, ep.accel[None], [ep.info["seed"]],
                          widths=[ep.info["box_width"]], batch_size=1)[0]
@@ -174,25 +177,30 @@ def test_execution_is_deterministic_and_refuses_a_wrong_config(setup, tmp_path):
     summary = plan_target(model, load_target(tgt), out, CFG)
     assert summary["horizon"] == STEPS and plan_target(model, None, out, CFG) == summary
     task = ExecutionTask(str(tmp_path / "a"), str(tgt), str(out), "feedback", model.pca,
-                         model.history, 8.0, {"round": 0})
+                         model.history, 8.0, {"round": 0}, model_dt=float(model.dt))
     first = execute_plan(task)
     second = execute_plan(dataclasses.replace(task, episode_dir=str(tmp_path / "b")))
     assert first == {**second, "episode_id": first["episode_id"]}
-    # each command is clip(U_i + K_i (X - X_bar_i)) on the projected simulator state
+    # executed as the deployed controller executes the same plan (the in-process loop of
+    # gran_ddp.inprocess_loop, whose ClosedLoopController ddp_node runs): the same commands to
+    # the last bit, the feedback bound and the box guard included
     from gran_common.bagio import read_episode
-    from gran_model.stacked_state import StackedLayout, box_coordinate
+    from gran_ddp.inprocess_loop import run_closed_loop
+    from gran_ddp.onpolicy import planner_config
 
-    ep = read_episode(tmp_path / "a")
-    C, dt = model.history, ep.info["frame_dt"]
-    L = StackedLayout(model.pca.num_modes, C)
-    z, p = model.pca.project(ep.positions), box_coordinate(ep.box_pos, ep.box_vel, dt)
+    pcfg = planner_config(STEPS, 8.0, CFG.max_iterations)
+    for mode, ep_dir in (("feedback", tmp_path / "a"), ("open_loop", tmp_path / "ol")):
+        if mode == "open_loop":
+            execute_plan(dataclasses.replace(task, mode=mode, episode_dir=str(ep_dir)))
+        ep = read_episode(ep_dir)
+        loop = run_closed_loop(model, tgt, pcfg, mode)
+        assert np.array_equal(ep.accel, loop.accel), (mode, ep.accel - loop.accel)
+        assert np.array_equal(ep.positions[-1], loop.final_positions), mode
+    C = model.history
     with np.load(out) as f:
-        U, X_bar, K = f["U"][:, 0], f["X"], f["K"][:, 0]
-        assert "K_uprev" not in f  # no control-change penalty: no previous-control term
-    want = [np.clip(U[i] + K[i] @ (L.stack(z[s - C: s + 1], p[s - C: s + 1]) - X_bar[i]),
-                    -8.0, 8.0) for i, s in enumerate(range(C, C + len(U)))]
-    np.testing.assert_allclose(ep.accel[C:], want, rtol=1e-9, atol=1e-9)
-    assert np.any(np.abs(ep.accel[C:] - np.clip(U, -8, 8)) > 1e-6)  # the gains act
+        U = f["U"][:, 0]
+    fb = read_episode(tmp_path / "a")
+    assert np.any(np.abs(fb.accel[C:] - np.clip(U, -8, 8)) > 1e-6)  # the gains act
     t = load_target(tgt)
     t.meta["seed"] = 999
     t.save(tmp_path / "tune_tiny.npz")
