@@ -71,7 +71,7 @@ LOG_FILE = "train_log.csv"
 # train_loss: the epoch's mean training objective (noise-injected; with the rollout terms
 # when rollout_steps > 1); in row 0, before any step, the noise-free one-step loss on the
 # training set instead, so it is not comparable with the later rows (a fine-tuning log reads
-# 0.14 there and ~1.0 after its first epoch with the model unchanged). The validation
+# 0.14 there and ~1.0 after its first epoch while its val_loss stays 0.136). The validation
 # columns are the same quantity in every row.
 LOG_FIELDS = ("epoch", "step", "lr", "train_loss", "val_loss", "val_rollout_rmse",
               "best_val_rollout_rmse", "elapsed_s")
