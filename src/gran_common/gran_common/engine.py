@@ -130,9 +130,7 @@ class LocalEngine(TaskEngine):
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in sorted(done, key=lambda f: running[f][0]):
                     i, pool = running.pop(fut)
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
+                    if isinstance(fut.exception(), BrokenProcessPool):
                         # this task's worker died (a segfault, the OOM killer, os._exit)
                         pool.shutdown(wait=False, cancel_futures=True)
                         deaths[i] += 1
@@ -143,8 +141,8 @@ class LocalEngine(TaskEngine):
                         queue.insert(0, i)  # run again first, in a fresh process
                         idle.append(self._new_pool(ctx))
                         continue
-                    idle.append(pool)
-                    yield i, result
+                    idle.append(pool)  # back in the clean-up's list before a re-raise
+                    yield i, fut.result()  # re-raises an exception of fn itself
             finished = True
         finally:
             pools = idle + [pool for _, pool in running.values()]

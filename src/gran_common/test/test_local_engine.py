@@ -57,6 +57,12 @@ def test_task_exception_is_reraised_not_retried(tmp_path):
     with pytest.raises(ValueError, match="bad value 2"):
         LocalEngine(2, max_retries=3).map(_square_or_die, items)
     assert len(list(tmp_path.glob("attempt_*"))) == 1
+    # no worker outlives the raise, the raising task's own included
+    import multiprocessing as mp
+    deadline = time.monotonic() + 10
+    while mp.active_children() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not mp.active_children()
 
 
 def test_bad_arguments_name_the_value():
