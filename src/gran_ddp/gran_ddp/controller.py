@@ -36,6 +36,12 @@ from gran_ddp.planner import PlannerConfig, config_for_mode, plan
 from gran_ddp.targets import Target
 
 
+def mode_max_feedback(cfg: PlannerConfig, mode: str | ExecutionMode) -> float | None:
+    """The feedback bound [m/s^2] of execution ``mode``: cfg.max_feedback, none in mpc
+    (gran_ddp.planner.config_for_mode)."""
+    return config_for_mode(cfg, str(ExecutionMode(mode))).max_feedback
+
+
 def make_executor(cfg: PlannerConfig, mode: str, layout: object, dt: float,
                   brake_time: float = 0.25, replan_interval: int = 1) -> PlanExecutor:
     """The PlanExecutor that runs ``cfg``'s plans in execution ``mode``: |u| <= cfg.u_max,
@@ -45,7 +51,7 @@ def make_executor(cfg: PlannerConfig, mode: str, layout: object, dt: float,
     return PlanExecutor(mode, control_dim=1, u_lower=-cfg.u_max, u_upper=cfg.u_max,
                         layout=layout, dt=dt, brake_time=brake_time,
                         replan_interval=replan_interval, feedback_gain=cfg.feedback_gain,
-                        max_feedback=config_for_mode(cfg, str(ExecutionMode(mode))).max_feedback)
+                        max_feedback=mode_max_feedback(cfg, mode))
 
 
 def make_box_guard(cfg: PlannerConfig, dt: float) -> BoxGuard:
@@ -135,19 +141,13 @@ class ClosedLoopController:
     def _make_guard(self) -> BoxGuard | None:
         return make_box_guard(self.cfg, self.dt) if self.use_guard else None
 
-    def _max_feedback(self, mode: str | ExecutionMode | None = None) -> float | None:
-        """The feedback bound of ``mode`` (default: the executor's): cfg.max_feedback, none
-        in mpc (gran_ddp.planner.config_for_mode)."""
-        m = self.executor.mode if mode is None else ExecutionMode(mode)
-        return config_for_mode(self.cfg, m.value).max_feedback
-
     @property
     def mode(self) -> ExecutionMode:
         return self.executor.mode
 
     def set_mode(self, mode: str) -> None:
         self.executor.mode = ExecutionMode(mode)
-        self.executor.max_feedback = self._max_feedback()
+        self.executor.max_feedback = mode_max_feedback(self.cfg, self.executor.mode)
 
     @property
     def engaged(self) -> bool:
@@ -159,7 +159,7 @@ class ClosedLoopController:
         # the execution settings of the cfg this plan was made with (ddp_node sets ctrl.cfg
         # and the mode per goal)
         self.executor.feedback_gain = float(self.cfg.feedback_gain)
-        self.executor.max_feedback = self._max_feedback()
+        self.executor.max_feedback = mode_max_feedback(self.cfg, self.executor.mode)
         self.executor.set_plan(StoredPlan.from_result(result, start_step))
         self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
         self.rti = None

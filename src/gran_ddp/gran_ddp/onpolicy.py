@@ -202,12 +202,15 @@ def episode_id(round_index: int, target_name: str, mode: str) -> str:
 
 
 # ---------------------------------------------------------------------------- execution
-def planner_config(horizon: int, u_max: float, max_iterations: int = 20) -> Any:
+def planner_config(horizon: int, u_max: float, max_iterations: int | None = None) -> Any:
     """The PlannerConfig of the loop's plans (defaults but horizon, iteration cap and |u|
-    bound); their executions use its execution settings too."""
+    bound); their executions use its execution settings too. ``max_iterations``: the plans'
+    cap (OnPolicyConfig.max_iterations); None keeps PlannerConfig's (executions plan
+    nothing)."""
     from gran_ddp.planner import PlannerConfig
 
-    return PlannerConfig(horizon=horizon, max_iterations=max_iterations, u_max=u_max)
+    caps = {} if max_iterations is None else {"max_iterations": int(max_iterations)}
+    return PlannerConfig(horizon=horizon, u_max=u_max, **caps)
 
 
 @dataclass(frozen=True)

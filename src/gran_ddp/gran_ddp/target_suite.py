@@ -21,7 +21,8 @@ workspace (the planner's [0.2, 0.8] m from a start at 0.5 m), exceeds |a| <= a_m
 too briefly, naming the violation.
 
 ``EVAL_SUITE`` (14 targets, every family and both directions, widths 0.30-0.45 m) and
-``TUNING_SET`` (5 targets, other parameters, widths and seeds) are disjoint: weights and
+``TUNING_SET`` (11 targets, other parameters, widths and seeds; the first 5 until 23 Dec
+2026) are disjoint: weights and
 defaults are tuned on the tuning set only. The presets example1/example2
 (:func:`gran_ddp.targets.preset_motion`) are written beside the suite.
 
@@ -208,6 +209,19 @@ TUNING_SET: tuple[MotionSpec, ...] = (
                0.45, 204, "tuning", "one 1.25 Hz swing of 0.08 m toward -x"),
     MotionSpec("tune_stop_go", "stop_and_go", -1, {"a1": 2.5, "n1": 10, "n2": 6, "pause": 8},
                0.40, 205, "tuning", "two pushes to -x with stops and a pause"),
+    # added 23 Dec 2026: the five above have no jab, no +x stop-and-go, no -x reversal, no fast
+    # oscillation and no hard stop, and no tuning plan took the box near the workspace bound,
+    # where feedback lost to open loop on the evaluation suite (results/RESULTS.md)
+    _push("tune_jab_pos", 1, 5.0, 7, 5, 0.45, 206, "tuning", "short hard jab to +x, hard stop"),
+    _push("tune_jab_neg", -1, 6.5, 5, 6, 0.35, 207, "tuning", "short hard jab to -x, firm stop"),
+    MotionSpec("tune_stop_go_pos", "stop_and_go", 1, {"a1": 3.5, "n1": 7, "n2": 4, "pause": 12},
+               0.30, 208, "tuning", "two pushes to +x with hard stops and a pause"),
+    MotionSpec("tune_reversal_neg", "reversal", -1, {"a1": 2.2, "n1": 13, "n2": 18, "n3": 9},
+               0.35, 209, "tuning", "push to -x, reverse to +x, stop"),
+    MotionSpec("tune_osc_fast", "oscillation", 1, {"f": 2.75, "d": 0.025, "periods": 2},
+               0.40, 210, "tuning", "two 2.75 Hz swings of 0.025 m toward +x"),
+    _push("tune_push_neg_hard", -1, 1.7, 22, 5, 0.30, 211, "tuning",
+          "push to -x at 1.7 m/s^2, hard stop (steep slope)"),
 )
 
 PRESET_SPECS: tuple[MotionSpec, ...] = (

@@ -48,6 +48,13 @@ def test_suite_covers_families_directions_widths_and_is_separate_from_tuning():
     assert len(names) == len(set(names))
     assert not {s.seed for s in EVAL_SUITE} & {s.seed for s in TUNING_SET}
     assert all(s.split == "tuning" for s in TUNING_SET)
+    # the tuning set has every family and direction of the suite, with other motions
+    assert fams <= {(s.family, s.direction) for s in TUNING_SET}
+
+    def motion(s):
+        return s.family, s.direction, tuple(sorted(s.params.items())), s.width
+
+    assert not {motion(s) for s in EVAL_SUITE} & {motion(s) for s in TUNING_SET}
     assert {s.name for s in suite_specs("eval")} >= {"example1", "example2"}
     assert not {s.name for s in suite_specs("tuning")} & {s.name for s in suite_specs("eval")}
 
