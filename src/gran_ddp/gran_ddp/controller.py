@@ -100,14 +100,17 @@ class ClosedLoopController:
     def __init__(self, model: object, cfg: PlannerConfig, mode: str = "feedback",
                  replan_interval: int = 1, brake_time: float = 0.25,
                  mpc_scheme: str = "rti", box_guard: bool = True,
-                 rti_pipeline: bool = True, prepare_pool: Executor | None = None) -> None:
+                 rti_pipeline: bool = True, prepare_pool: Executor | None = None,
+                 rti_iterations: int = 1) -> None:
         """``mpc_scheme``: "rti" (default; one real-time iteration of gran_ddp.rti every
         ``replan_interval`` steps, 1 = every step) or "replan" (a warm-started plan of
         ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps). ``box_guard``:
         project every planned command onto the accelerations that keep the task's hard box
         constraints satisfiable (gran_ddp.box_guard; counts in ``guard_counts``).
         ``rti_pipeline``: prepare each RTI tick after the previous command, from the model's
-        prediction (module docstring); ``prepare_pool`` runs that preparation concurrently."""
+        prediction (module docstring); ``prepare_pool`` runs that preparation concurrently.
+        ``rti_iterations``: Gauss-Newton iterations per MPC tick (1: the real-time iteration;
+        each further one costs one more tick)."""
         from gran_ddp.granular_system import GranularSystem
         if mpc_scheme not in ("rti", "replan"):
             raise ValueError(f"mpc_scheme must be 'rti' or 'replan', got {mpc_scheme!r}")
@@ -116,6 +119,9 @@ class ClosedLoopController:
         self.mpc_scheme = mpc_scheme
         self.rti = None  # gran_ddp.rti.RealTimeIteration while a plan is installed (rti)
         self.rti_pipeline = bool(rti_pipeline)
+        if not (isinstance(rti_iterations, int) and rti_iterations >= 1):
+            raise ValueError(f"rti_iterations must be an integer >= 1, got {rti_iterations!r}")
+        self.rti_iterations = rti_iterations
         self.prepare_pool = prepare_pool
         # the prepared tick: (step, Future or result, compute seconds or None)
         self._pending: tuple[int, Future | ILQRResult | None, float | None] | None = None
@@ -253,13 +259,28 @@ class ClosedLoopController:
             # the measured frames k-C+1..k and the model's newest frame k+1 (the model's
             # own output would round the measured history to its dtype)
             x_pred = np.concatenate([X[block:], system.f(X, u)[-block:]])
-            return rti.tick(nxt, x_pred, u), time.perf_counter() - t0
+            return self._ticks(rti, nxt, x_pred, u), time.perf_counter() - t0
 
         if self.prepare_pool is None:
             result, seconds = prepare()
             self._pending = (nxt, result, seconds)
         else:
             self._pending = (nxt, self.prepare_pool.submit(prepare), None)
+
+    def _ticks(self, rti: object, step: int, x: np.ndarray, u_prev: np.ndarray
+               ) -> ILQRResult | None:
+        """``rti_iterations`` RTI iterations at ``step`` from ``x``: each after the first
+        linearises about the nominal the one before left (its X[0] is ``x``)."""
+        result = rti.tick(step, x, u_prev)
+        costs = [] if result is None else [result.cost]
+        for _ in range(self.rti_iterations - 1):
+            if result is None:
+                break
+            result = rti.tick(step, x, u_prev)
+            costs.append(result.cost)
+        if result is not None:
+            result.iterations, result.cost_history = len(costs), np.array(costs)
+        return result
 
     def _drain(self) -> tuple[int, ILQRResult | None, float] | None:
         """Wait for the pending preparation (if any) and take it: (step, result, seconds)."""
@@ -327,7 +348,7 @@ class ClosedLoopController:
             self._drain()
             t0 = time.perf_counter()
             u_prev = self.executor.last_u if self.executor.last_u is not None else np.zeros(1)
-            result = self.rti.tick(step, X, u_prev)
+            result = self._ticks(self.rti, step, X, u_prev)
             if result is None:
                 return
             seconds = time.perf_counter() - t0

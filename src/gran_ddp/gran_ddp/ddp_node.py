@@ -57,6 +57,8 @@ SPECS = [
               "tuning targets, results/tuning/flip_plan_starts)", 0, 32),
     ParamSpec("replan_interval", 1, "MPC: one real-time iteration (gran_ddp.rti) every this "
               "many steps", 1, 10_000),
+    ParamSpec("rti_iterations", 1, "MPC: Gauss-Newton iterations per tick (1: the real-time "
+              "iteration; each more costs one more tick)", 1, 100),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
     ParamSpec("control_weight", 0.03, "[s^4/m^2] R of open_loop and feedback plans", 0.0, 1e6),
     ParamSpec("mpc_control_weight", 0.03, "[s^4/m^2] R of the mpc mode's plan and re-plans "
@@ -174,7 +176,8 @@ def main(args: list[str] | None = None) -> int:
                                         brake_time=self.p["brake_time"],
                                         box_guard=self.p["box_guard"],
                                         rti_pipeline=self.p["rti_pipeline"],
-                                        prepare_pool=self.prepare_pool)
+                                        prepare_pool=self.prepare_pool,
+                                        rti_iterations=self.p["rti_iterations"])
 
         # -- planning ------------------------------------------------------------------
         def on_goal(self, goal) -> GoalResponse:

@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", nargs="*", default=[],
                    help=f"NAME=V1,V2,... overrides of CostWeights or of the PlannerConfig "
                         "fields mpc_control_weight, control_final, feedback_gain and "
-                        "max_feedback (0: no bound), or the controller flag rti_pipeline (0/1) "
+                        "max_feedback (0: no bound), or the controller options "
+                        "rti_pipeline (0/1) and rti_iterations (1, 2, ...) "
                         f"({', '.join(WEIGHT_NAMES)});"
                         " the sweep is their product (none: the defaults only)")
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)

@@ -102,6 +102,22 @@ def test_controller_mpc_runs_one_rti_tick_every_step(setup):
         ClosedLoopController(model, cfg, mode="mpc", mpc_scheme="sqp")
 
 
+def test_more_gauss_newton_iterations_per_tick_never_raise_the_tick_cost(setup):
+    """rti_iterations = 2: the second iteration of a tick starts from the first's nominal and
+    rolls out step size 0 among the others, so on the exact model its cost is at most the
+    first's; every tick records both."""
+    model, _, cfg, _, system = setup
+    u1, c1 = _run_mpc(setup, system.f, rti_pipeline=False)
+    u2, c2 = _run_mpc(setup, system.f, rti_pipeline=False, rti_iterations=2)
+    assert [r.step for r in c1.replans] == [r.step for r in c2.replans]
+    assert all(r.iterations == 2 for r in c2.replans)
+    # the first tick starts from the same state and nominal in both loops
+    assert c2.replans[0].cost <= c1.replans[0].cost * (1 + 1e-9)
+    assert not np.array_equal(u1, u2)  # the extra iteration moved the plan
+    with pytest.raises(ValueError, match="rti_iterations must be an integer >= 1, got 0"):
+        ClosedLoopController(model, cfg, mode="mpc", rti_iterations=0)
+
+
 def _run_mpc(setup, plant, **kw) -> tuple[np.ndarray, ClosedLoopController]:
     """Closed loop of the MPC controller on ``plant(x, u) -> x_next``: the commands [N]."""
     res, system = setup[3], setup[4]
