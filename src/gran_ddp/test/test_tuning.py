@@ -100,6 +100,19 @@ def test_grid_parsing_and_bad_values():
         parse_grid(["control=a"])
     with pytest.raises(ValueError, match="finite and >= 0"):
         parse_grid(["control=-1"])
+    # controller options: a flag and an iteration count
+    from gran_ddp.tuning import controller_options
+
+    assert parse_grid(["rti_iterations=1,2"]) == [{"rti_iterations": 1.0},
+                                                  {"rti_iterations": 2.0}]
+    assert controller_options({"rti_iterations": 2.0, "rti_pipeline": 0.0}) == {
+        "rti_pipeline": False, "rti_iterations": 2}
+    with pytest.raises(ValueError, match="rti_iterations must be integers >= 1"):
+        parse_grid(["rti_iterations=1.5"])
+    with pytest.raises(ValueError, match="rti_iterations must be integers >= 1"):
+        parse_grid(["rti_iterations=0"])
+    with pytest.raises(ValueError, match="rti_pipeline is a flag"):
+        parse_grid(["rti_pipeline=2"])
 
 
 def test_summary_counts_targets_no_worse_than_open_loop():
