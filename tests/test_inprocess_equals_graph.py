@@ -6,6 +6,11 @@ Not bit for bit: the graph projects the float32 clouds of /gran/cloud, the in-pr
 the simulator's float64 frames, so the feedback sees states that differ at float32 rounding
 (~1e-7 relative). Tolerances: commands within 1e-3 m/s^2 (u_max is 8), final particles
 within 0.01 mm, A-D within 0.01 mm.
+
+The graph runs with a 120 s state timeout: the comparison is of the computation, and a
+watchdog's safe command on a loaded machine (a clean clone's test run beside two busy tuning
+workers once waited more than the default 3 s for a state at step 20) is not part of it.
+The graph's summary must report no safe command.
 """
 from __future__ import annotations
 
@@ -29,9 +34,12 @@ pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
 def _graph(out: Path) -> tuple[np.ndarray, np.ndarray]:
     res = subprocess.run(["ros2", "run", "gran_eval", "closed_loop", "--model", str(MODEL),
                           "--target", "example2", "--mode", "feedback", "--steps", str(STEPS),
-                          "--max-iterations", "3", "--no-evaluate", "--out", str(out)],
+                          "--max-iterations", "3", "--no-evaluate", "--out", str(out),
+                          "--ddp-param", "state_timeout:=120.0"],
                          capture_output=True, text=True, env=node_env(), timeout=900)
     assert res.returncode == 0, f"{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["safe_commands"] == 0, f"the graph sent safe commands: {summary}"
     cmds, last = [], None
     for topic, _, _, msg in read_messages(out / "bag"):
         if topic == topics.BOX_COMMAND:
