@@ -35,8 +35,10 @@ VARIANTS = ("model", "last_residual", "decayed_0.9", "mean_of_5")
 
 
 def own_motion_states(model, system, target) -> tuple[np.ndarray, np.ndarray]:
-    """Stacked states [K+1-C, n] of steps C..K and the commands [K] along the target's own
-    motion re-simulated (commands 0 over the first C steps, as the target was made)."""
+    """Stacked states X [N+1, n] of steps C..C+N and the commands U [N] (U[i] is the command
+    of X[i]) of the target's own motion re-simulated: C zero commands from its recorded
+    config and seed (its initial frames, checked by start_scene), then its N recorded
+    commands, as the target was made and as the closed loop commands step C on."""
     from gran_ddp.inprocess_loop import start_scene
     from gran_model.stacked_state import box_coordinate
 
@@ -44,7 +46,7 @@ def own_motion_states(model, system, target) -> tuple[np.ndarray, np.ndarray]:
     scene = start_scene(target, C)
     U = np.asarray(target.reference_accels, dtype=np.float64)
     frames = scene.frames
-    for u in U[C:]:
+    for u in U:
         frames.append(scene.sim.step(float(u)))
     Z = np.stack([model.pca.project(f.positions) for f in frames])
     Bx = np.stack([box_coordinate(f.box_pos, f.box_vel, scene.dt) for f in frames])
@@ -52,14 +54,14 @@ def own_motion_states(model, system, target) -> tuple[np.ndarray, np.ndarray]:
     return X, U
 
 
-def prediction_errors(model, system, X: np.ndarray, U: np.ndarray, C: int) -> dict:
-    """Residual statistics and the H-step errors [mm] of each variant (module docstring)."""
-    lay = system.layout
-    blk, m2 = lay.block, 2 * int(model.num_modes)
-    K = X.shape[0] - 1  # X[i] is step C + i
-    pred = system.step(X[:-1], U[C:C + K].reshape(-1, 1))
+def prediction_errors(model, system, X: np.ndarray, U: np.ndarray) -> dict:
+    """Residual statistics and the H-step errors [mm] of each variant (module docstring);
+    X [N+1, n], U [N] as own_motion_states returns them."""
+    blk, m2 = system.layout.block, 2 * int(model.num_modes)
+    K = X.shape[0] - 1
+    pred = system.step(X[:-1], U.reshape(-1, 1))
     R = np.zeros_like(X[:, -blk:])
-    R[1:] = X[1:, -blk:] - pred[:, -blk:]  # R[i]: residual of the step into C + i
+    R[1:] = X[1:, -blk:] - pred[:, -blk:]  # R[i]: residual of the step into X[i]
     rz = R[1:, :m2]
     ac = [np.corrcoef(rz[:-1, i], rz[1:, i])[0, 1] for i in range(m2)]
     out = {"residual_rms_mm": 1e3 * float(np.sqrt(np.mean(rz ** 2))),
@@ -84,7 +86,7 @@ def prediction_errors(model, system, X: np.ndarray, U: np.ndarray, C: int) -> di
                  "mean_of_5": np.mean([R[starts - j] for j in range(5)], axis=0)}[name]
             x = X[starts].copy()
             for j in range(H):
-                x = system.step(x, U[C + starts + j].reshape(-1, 1))
+                x = system.step(x, U[starts + j].reshape(-1, 1))
                 x[:, -blk:] += d * (0.9 ** j if name == "decayed_0.9" else 1.0)
             res[name] = float(np.mean(full_space_mm(x, X[starts + H])))
         out[f"H{H}_mm"] = res
@@ -111,7 +113,6 @@ def main(argv: list[str] | None = None) -> int:
         files += sorted(Path(t).glob("*.npz")) if Path(t).is_dir() else [Path(t)]
     model = load_model(a.model)
     system = GranularSystem(model)
-    C = int(model.history)
     results, t0 = {}, time.perf_counter()
     for f in files:
         target = load_target(f)
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{f}: split {split!r}, only tuning targets are accepted", file=sys.stderr)
             return 2
         X, U = own_motion_states(model, system, target)
-        results[target.name] = r = prediction_errors(model, system, X, U, C)
+        results[target.name] = r = prediction_errors(model, system, X, U)
         hs = "  ".join(f"H{H}: " + " / ".join(f"{r[f'H{H}_mm'][v]:.2f}" for v in VARIANTS)
                        for H in HORIZONS if f"H{H}_mm" in r)
         print(f"{target.name:20s} residual {r['residual_rms_mm']:.3f} mm, lag-1 autocorr "
