@@ -210,8 +210,9 @@ TUNING_SET: tuple[MotionSpec, ...] = (
     MotionSpec("tune_stop_go", "stop_and_go", -1, {"a1": 2.5, "n1": 10, "n2": 6, "pause": 8},
                0.40, 205, "tuning", "two pushes to -x with stops and a pause"),
     # added 23 Dec 2026: the five above have no jab, no +x stop-and-go, no -x reversal, no fast
-    # oscillation and no hard stop, and no tuning plan took the box near the workspace bound,
-    # where feedback lost to open loop on the evaluation suite (results/RESULTS.md)
+    # oscillation and no hard stop, and no closed loop of the defaults on them reached a
+    # workspace bound (box x 0.247-0.721 m), where feedback lost to open loop on the
+    # evaluation suite (results/RESULTS.md)
     _push("tune_jab_pos", 1, 5.0, 7, 5, 0.45, 206, "tuning", "short hard jab to +x, hard stop"),
     _push("tune_jab_neg", -1, 6.5, 5, 6, 0.35, 207, "tuning", "short hard jab to -x, firm stop"),
     MotionSpec("tune_stop_go_pos", "stop_and_go", 1, {"a1": 3.5, "n1": 7, "n2": 4, "pause": 12},

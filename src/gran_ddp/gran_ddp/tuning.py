@@ -45,8 +45,21 @@ WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", 
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
 PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
                  "plan_starts", "mpc_plan_starts")
-# ClosedLoopController options (0 / 1 for a flag)
+# ClosedLoopController options (values checked and converted by _controller_value)
 CONTROLLER_NAMES = ("rti_pipeline", "rti_iterations")
+
+
+def _controller_value(name: str, v: float) -> bool | int:
+    """The ClosedLoopController value of sweep value ``v`` of option ``name``
+    (``rti_pipeline``: a flag, 0 or 1; ``rti_iterations``: an integer >= 1); ValueError
+    naming a bad one."""
+    if name == "rti_pipeline":
+        if v not in (0.0, 1.0):
+            raise ValueError(f"rti_pipeline is a flag, its values must be 0 or 1, got {v}")
+        return bool(v)
+    if v != int(v) or v < 1:
+        raise ValueError(f"rti_iterations must be integers >= 1, got {v}")
+    return int(v)
 
 
 def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
@@ -66,10 +79,11 @@ def parse_grid(items: Sequence[str]) -> list[dict[str, float]]:
             raise ValueError(f"grid item {item!r}: values must be numbers") from None
         if not vals or not all(np.isfinite(v) and v >= 0 for v in vals):
             raise ValueError(f"grid item {item!r}: values must be finite and >= 0")
-        if name == "rti_iterations" and not all(v == int(v) and v >= 1 for v in vals):
-            raise ValueError(f"grid item {item!r}: rti_iterations must be integers >= 1")
-        if name == "rti_pipeline" and not all(v in (0.0, 1.0) for v in vals):
-            raise ValueError(f"grid item {item!r}: {name} is a flag, its values must be 0 or 1")
+        try:
+            for v in vals if name in CONTROLLER_NAMES else []:
+                _controller_value(name, v)  # refuses a bad value
+        except ValueError as err:
+            raise ValueError(f"grid item {item!r}: {err}") from None
         axes[name] = vals
     names = list(axes)
     return [dict(zip(names, combo, strict=True)) for combo in
@@ -102,18 +116,8 @@ def setting_config(setting: dict[str, float]) -> Any:
 def controller_options(setting: dict[str, float]) -> dict[str, Any]:
     """The ClosedLoopController options of a sweep setting (``rti_pipeline``: 0 or 1;
     ``rti_iterations``: an integer >= 1)."""
-    out: dict[str, Any] = {}
-    if "rti_pipeline" in setting:
-        v = setting["rti_pipeline"]
-        if v not in (0.0, 1.0):
-            raise ValueError(f"rti_pipeline = {v} must be 0 or 1")
-        out["rti_pipeline"] = bool(v)
-    if "rti_iterations" in setting:
-        v = setting["rti_iterations"]
-        if v != int(v) or v < 1:
-            raise ValueError(f"rti_iterations = {v} must be an integer >= 1")
-        out["rti_iterations"] = int(v)
-    return out
+    return {name: _controller_value(name, setting[name])
+            for name in CONTROLLER_NAMES if name in setting}
 
 
 _MODELS: dict[str, Any] = {}  # model directory -> loaded model, per worker process
