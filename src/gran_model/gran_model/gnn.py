@@ -59,6 +59,14 @@ class GNSConfig:
         wall_sampling: how the box nodes are picked from the wall particles
             (gran_model.data.subsample_walls: "contour" or "fps").
         dt: frame period (s), for the global box velocity and acceleration features.
+        box_position_feature: give the network the box's world position as a global
+            feature (GNS: every global). False holds it at the training mean (normalised
+            0): the reduced particles are in the box frame, where the dynamics do not depend
+            on where the box stands, so the feature can only carry correlations of the
+            training design (a sinusoid's position tells its phase) and lets a planner move
+            the box to positions the data never held for their effect on the prediction.
+            A model trained with True runs with False when its metadata says so (its network
+            then sees the box at the data's mean position; models/reference/COMMAND).
     """
 
     num_modes: int = 8
@@ -74,6 +82,7 @@ class GNSConfig:
     activation: str = "relu"
     wall_sampling: str = "contour"
     dt: float = 1.0 / 60.0
+    box_position_feature: bool = True
 
     def __post_init__(self) -> None:
         checks = {
@@ -93,6 +102,9 @@ class GNSConfig:
                              f"{self.wall_sampling!r}")
         if not self.dt > 0:
             raise ValueError(f"GNSConfig.dt must be > 0 s, got {self.dt}")
+        if not isinstance(self.box_position_feature, bool):
+            raise ValueError("GNSConfig.box_position_feature must be true or false, got "
+                             f"{self.box_position_feature!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -202,6 +214,12 @@ class GNS(nn.Module):
         types = torch.zeros(c.num_modes + c.num_box_particles, dtype=torch.long)
         types[: c.num_modes] = torch.arange(1, c.num_modes + 1) if c.per_mode_types else 1
         self.register_buffer("node_types", types, persistent=False)
+        # multiplies the normalised globals [bx, by, vx, vy, ax, ay, u]: 0 on the box
+        # position unless GNSConfig.box_position_feature (not saved: it follows the config)
+        glob_mask = torch.ones(7, dtype=self.glob_std.dtype)
+        if not c.box_position_feature:
+            glob_mask[:2] = 0.0
+        self.register_buffer("glob_mask", glob_mask, persistent=False)
         recv, send, incidence = graph_edges(c.num_modes, c.num_box_particles, c.box_box_edges)
         self.register_buffer("receivers", recv, persistent=False)
         self.register_buffer("senders", send, persistent=False)
@@ -271,7 +289,7 @@ class GNS(nn.Module):
             b[:, -1], (b[:, -1] - b[:, -2]) / c.dt,
             (b[:, -1] - 2.0 * b[:, -2] + b[:, -3]) / c.dt**2, u[:, None],
         ], dim=-1)
-        glob = (glob - self.glob_mean) / self.glob_std  # [B, 7]
+        glob = (glob - self.glob_mean) / self.glob_std * self.glob_mask  # [B, 7]
         P = torch.cat([pos, bpos], dim=1)  # [B, N, 2]
         N = m + nb
         vel_all = torch.cat([vel, vel.new_zeros(B, nb, 2 * C)], dim=1)

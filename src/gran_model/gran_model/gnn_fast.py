@@ -150,12 +150,13 @@ class _Kernel(nn.Module):
                 D_in[(C - 1) * blk + bx + d, g0 + 4 + d] = -2.0
                 D_in[(C - 2) * blk + bx + d, g0 + 4 + d] = 1.0
             D_in[n, g0 + 6] = 1.0
+            gmask = gns.glob_mask.detach().to(f64)  # GNSConfig.box_position_feature
             gscale = torch.tensor([1.0, 1.0, 1 / dt, 1 / dt, 1 / dt**2, 1 / dt**2, 1.0],
-                                  dtype=f64) / st["glob_std"]
+                                  dtype=f64) / st["glob_std"] * gmask
             buf("in_map", D_in)
             buf("in_scale", torch.cat([scale.reshape(-1), gscale]))
             buf("in_offset", torch.cat([offset.reshape(-1),
-                                        -st["glob_mean"] / st["glob_std"]]))
+                                        -st["glob_mean"] / st["glob_std"] * gmask]))
             D_next = torch.zeros(n + 1, n, dtype=f64)
             D_next[torch.arange(blk, n), torch.arange(0, n - blk)] = 1.0  # shift
             zc = C * blk + torch.arange(2 * m)

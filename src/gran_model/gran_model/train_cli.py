@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the box nodes are picked from the wall particles")
     g.add_argument("--shared-type", action="store_true",
                    help="one particle type for all reduced particles (default: one per mode)")
+    g.add_argument("--no-box-position", action="store_true",
+                   help="leave the box's world position out of the global features "
+                        "(GNSConfig.box_position_feature)")
     g = p.add_argument_group("optimisation")
     g.add_argument("--epochs", type=int, default=d.epochs)
     g.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -81,7 +84,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         num_modes=a.modes, variance=a.variance, history=a.history,
         num_box_particles=a.box_particles, latent=a.latent, mlp_hidden=a.hidden,
         mlp_layers=a.mlp_layers, mp_steps=a.mp_steps, type_embedding=a.type_embedding,
-        per_mode_types=not a.shared_type, wall_sampling=a.wall_sampling, epochs=a.epochs,
+        per_mode_types=not a.shared_type, wall_sampling=a.wall_sampling,
+        box_position_feature=not a.no_box_position, epochs=a.epochs,
         batch_size=a.batch_size, lr=a.lr,
         lr_final=a.lr_final, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
         noise_scale=a.noise, rollout_steps=a.rollout_steps, rollout_stride=a.rollout_stride,

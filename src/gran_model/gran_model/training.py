@@ -92,6 +92,7 @@ class TrainConfig:
     type_embedding: int = 8
     per_mode_types: bool = True
     wall_sampling: str = "contour"  # box nodes from the walls: "contour" or "fps"
+    box_position_feature: bool = True  # GNSConfig.box_position_feature
     epochs: int = 100
     batch_size: int = 64
     lr: float = 1e-3
@@ -134,7 +135,8 @@ class TrainConfig:
                          mlp_hidden=self.mlp_hidden, mlp_layers=self.mlp_layers,
                          mp_steps=self.mp_steps, type_embedding=self.type_embedding,
                          per_mode_types=self.per_mode_types,
-                         wall_sampling=self.wall_sampling, dt=dt)
+                         wall_sampling=self.wall_sampling, dt=dt,
+                         box_position_feature=self.box_position_feature)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -549,7 +551,10 @@ def _train(episodes: Sequence[Any], cfg: TrainConfig, out: Path, resume: bool,
     model = LearnedModel(gns, pca, train_red[_default_box_index(train_red)].box_particles)
     if init_model is not None:  # fine-tune: start from its weights and statistics
         want, have = dataclasses.asdict(gcfg), dataclasses.asdict(init_model.config)
-        diff = sorted(k for k in want if want[k] != have.get(k))
+        # the box position feature may be switched off: the weights stay valid (the network
+        # then sees the feature at its training mean)
+        diff = sorted(k for k in want if want[k] != have.get(k)
+                      and k != "box_position_feature")
         if diff:
             raise ValueError(f"cannot fine-tune model {init_model.model_id}: its GNN config "
                              f"differs from the training config in {diff}")

@@ -122,6 +122,7 @@ def test_policy_rollout_matches_the_line_search_recursion():
     dict(activation="silu", mlp_layers=1, mp_steps=3, box_box_edges=True),
     dict(activation="tanh", mlp_layers=0, mp_steps=1, per_mode_types=False),
     dict(activation="relu", mlp_layers=2, mp_steps=0),
+    dict(activation="silu", mlp_layers=2, mp_steps=2, box_position_feature=False),
 ])
 def test_other_architectures_float64(episodes, cfg):
     from gran_model.data import reduce_episode

@@ -187,6 +187,7 @@ ARCHITECTURES = [
     dict(activation="tanh", mlp_layers=0, mp_steps=1, per_mode_types=False),
     dict(activation="relu", mlp_layers=2, mp_steps=0),
     dict(activation="tanh", mlp_layers=3, mp_steps=1, latent=8, mlp_hidden=20),
+    dict(activation="relu", mlp_layers=2, mp_steps=2, box_position_feature=False),
 ]
 
 
