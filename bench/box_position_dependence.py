@@ -98,18 +98,14 @@ def main(argv: list[str] | None = None) -> int:
 
     apply_thread_policy(a.threads)
     from gran_ddp.granular_system import GranularSystem
-    from gran_ddp.targets import load_target
+    from gran_ddp.onpolicy import OnPolicyError, load_tuning_targets
     from gran_model.model_io import load_model
 
-    files = []
-    for t in a.targets:
-        files += sorted(Path(t).glob("*.npz")) if Path(t).is_dir() else [Path(t)]
-    targets = [load_target(f) for f in files]
-    for f, t in zip(files, targets):
-        if t.meta.get("split") != "tuning":
-            print(f"{f}: split {t.meta.get('split')!r}, only tuning targets are accepted",
-                  file=sys.stderr)
-            return 2
+    try:  # tuning targets only, by their recorded split (the one check of gran_ddp)
+        targets = [t for _, t in load_tuning_targets(a.targets)]
+    except OnPolicyError as err:
+        print(err, file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     doc: dict = {"shifts": a.shifts, "models": {}}
     if a.sim_shift:

@@ -105,21 +105,18 @@ def main(argv: list[str] | None = None) -> int:
 
     apply_thread_policy(a.threads)
     from gran_ddp.granular_system import GranularSystem
-    from gran_ddp.targets import load_target
+    from gran_ddp.onpolicy import OnPolicyError, load_tuning_targets
     from gran_model.model_io import load_model
 
-    files = []
-    for t in a.targets:
-        files += sorted(Path(t).glob("*.npz")) if Path(t).is_dir() else [Path(t)]
+    try:  # tuning targets only, by their recorded split (the one check of gran_ddp)
+        targets = [t for _, t in load_tuning_targets(a.targets)]
+    except OnPolicyError as err:
+        print(err, file=sys.stderr)
+        return 2
     model = load_model(a.model)
     system = GranularSystem(model)
     results, t0 = {}, time.perf_counter()
-    for f in files:
-        target = load_target(f)
-        split = target.meta.get("split")
-        if split != "tuning":
-            print(f"{f}: split {split!r}, only tuning targets are accepted", file=sys.stderr)
-            return 2
+    for target in targets:
         X, U = own_motion_states(model, system, target)
         results[target.name] = r = prediction_errors(model, system, X, U)
         hs = "  ".join(f"H{H}: " + " / ".join(f"{r[f'H{H}_mm'][v]:.2f}" for v in VARIANTS)
