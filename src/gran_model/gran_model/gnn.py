@@ -66,7 +66,8 @@ class GNSConfig:
             training design (a sinusoid's position tells its phase) and lets a planner move
             the box to positions the data never held for their effect on the prediction.
             A model trained with True runs with False when its metadata says so (its network
-            then sees the box at the data's mean position; models/reference/COMMAND).
+            then sees the box at the data's mean position;
+            models/candidates/pinned_reference/COMMAND).
     """
 
     num_modes: int = 8

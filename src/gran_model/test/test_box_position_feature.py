@@ -16,7 +16,6 @@ from gran_model.features import compute_stats
 from gran_model.gnn import GNS, GNSConfig
 from gran_model.gnn_numpy import NumpyGNS
 from gran_model.pca import fit_pca
-from gran_model.stacked_state import StackedLayout
 from gran_model.transition import LearnedModel
 
 
@@ -35,13 +34,9 @@ def _model(episodes, box_position_feature: bool) -> tuple[LearnedModel, np.ndarr
     return model, X.numpy(), w.u[sel] + 0.3
 
 
-def _layout(model: LearnedModel) -> StackedLayout:
-    return StackedLayout(num_modes=model.num_modes, history=model.history)
-
-
 def _shifted(model: LearnedModel, X: np.ndarray, dx: float) -> np.ndarray:
     """X with every frame's box coordinate moved by dx [m] in x (a rigid shift)."""
-    L, Xs = _layout(model), X.copy()
+    L, Xs = model.transition.layout, X.copy()
     for k in range(L.num_frames):
         Xs[:, L.box_x_index(k)] += dx
     return Xs
@@ -49,7 +44,7 @@ def _shifted(model: LearnedModel, X: np.ndarray, dx: float) -> np.ndarray:
 
 def _sand(model: LearnedModel, X: np.ndarray) -> np.ndarray:
     """The newest frame's reduced coordinates [B, 2m] of stacked states X [B, n]."""
-    return X[:, _layout(model).reduced_slice(-1)]
+    return X[:, model.transition.layout.reduced_slice(-1)]
 
 
 @pytest.mark.parametrize("feature", [True, False])
@@ -79,7 +74,7 @@ def test_prediction_depends_on_the_box_position_only_with_the_feature(episodes, 
                 "the box position feature")
     # Jacobians: no sensitivity to the box position columns without the feature
     _, A, _ = model.jacobians(Xt, Ut)
-    L = _layout(model)
+    L = model.transition.layout
     rows = L.reduced_slice(-1)
     cols = [L.box_x_index(k) for k in range(L.num_frames)]
     # the box x columns enter through the velocity and acceleration features as well; their
