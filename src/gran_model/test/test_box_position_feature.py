@@ -11,27 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from gran_model.data import make_windows, reduce_episode
-from gran_model.features import compute_stats
-from gran_model.gnn import GNS, GNSConfig
+from gran_model.gnn import GNSConfig
 from gran_model.gnn_numpy import NumpyGNS
-from gran_model.pca import fit_pca
 from gran_model.transition import LearnedModel
-
-
-def _model(episodes, box_position_feature: bool) -> tuple[LearnedModel, np.ndarray,
-                                                           np.ndarray]:
-    pca = fit_pca([e.positions for e in episodes[:6]], num_modes=4)
-    red = [reduce_episode(e, pca, 6) for e in episodes[:6]]
-    w = make_windows(red, 5)
-    stats = compute_stats(w, [r.box_particles for r in red], 1 / 60)
-    torch.manual_seed(2)
-    config = GNSConfig(num_modes=4, history=5, num_box_particles=6, latent=16, mlp_hidden=12,
-                       type_embedding=4, box_position_feature=box_position_feature)
-    model = LearnedModel(GNS(config, stats), pca, red[0].box_particles).double().eval()
-    sel = np.linspace(0, len(w) - 1, 5).astype(int)
-    X = model.transition.stack(torch.tensor(w.z_hist[sel]), torch.tensor(w.box_hist[sel]))
-    return model, X.numpy(), w.u[sel] + 0.3
 
 
 def _shifted(model: LearnedModel, X: np.ndarray, dx: float) -> np.ndarray:
@@ -48,8 +30,9 @@ def _sand(model: LearnedModel, X: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("feature", [True, False])
-def test_prediction_depends_on_the_box_position_only_with_the_feature(episodes, feature):
-    model, X, u = _model(episodes, feature)
+def test_prediction_depends_on_the_box_position_only_with_the_feature(make_small_model,
+                                                                      feature):
+    model, X, u = make_small_model(seed=2, states=5, box_position_feature=feature)
     Xs = _shifted(model, X, 0.15)
     Xt, Xst = torch.as_tensor(X), torch.as_tensor(Xs)
     Ut = torch.as_tensor(u)[:, None]

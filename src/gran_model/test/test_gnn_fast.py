@@ -14,8 +14,6 @@ import numpy as np
 import pytest
 import torch
 
-from gran_model.data import make_windows
-from gran_model.gnn import GNS, GNSConfig
 from gran_model.gnn_fast import FastGNS
 from gran_model.transition import LearnedModel
 
@@ -124,23 +122,9 @@ def test_policy_rollout_matches_the_line_search_recursion():
     dict(activation="relu", mlp_layers=2, mp_steps=0),
     dict(activation="silu", mlp_layers=2, mp_steps=2, box_position_feature=False),
 ])
-def test_other_architectures_float64(episodes, cfg):
-    from gran_model.data import reduce_episode
-    from gran_model.features import compute_stats
-    from gran_model.pca import fit_pca
-
-    pca = fit_pca([e.positions for e in episodes[:6]], num_modes=4)
-    red = [reduce_episode(e, pca, 6) for e in episodes[:6]]
-    w = make_windows(red, 5)
-    stats = compute_stats(w, [r.box_particles for r in red], 1 / 60)
-    torch.manual_seed(1)
-    config = GNSConfig(num_modes=4, history=5, num_box_particles=6, latent=16, mlp_hidden=12,
-                       type_embedding=4, **cfg)
-    model = LearnedModel(GNS(config, stats), pca, red[0].box_particles).double().eval()
-    sel = np.linspace(0, len(w) - 1, 7).astype(int)
-    X = model.transition.stack(torch.tensor(w.z_hist[sel]), torch.tensor(w.box_hist[sel]))
-    U = torch.tensor(w.u[sel])[:, None] + 0.3
-    _compare(model, X, U, 1e-10)
+def test_other_architectures_float64(make_small_model, cfg):
+    model, X, u = make_small_model(**cfg)
+    _compare(model, torch.tensor(X), torch.tensor(u)[:, None], 1e-10)
 
 
 def test_fast_path_rejects_bad_inputs():

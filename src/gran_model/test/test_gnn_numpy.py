@@ -19,8 +19,6 @@ import numpy as np
 import pytest
 import torch
 
-from gran_model.data import make_windows
-from gran_model.gnn import GNS, GNSConfig
 from gran_model.gnn_numpy import NumpyGNS
 from gran_model.stacked_state import StackedLayout
 from gran_model.transition import LearnedModel
@@ -155,32 +153,6 @@ def test_reference_model_policy_rollout_matches_the_line_search_recursion(refere
     np.testing.assert_allclose(U_np, U_f, rtol=0, atol=tol * 4)
 
 
-def _small_model(episodes, seed: int = 1, **cfg) -> tuple[LearnedModel, np.ndarray, np.ndarray]:
-    """Untrained float64 model (default m = 4, C = 5, 6 box particles, latent 16, hidden 12;
-    ``cfg`` overrides GNSConfig fields) with random LayerNorm gains and shifts, and 7 dataset
-    states X [7, n] with controls [7] (m/s^2)."""
-    from gran_model.data import reduce_episode
-    from gran_model.features import compute_stats
-    from gran_model.pca import fit_pca
-
-    pca = fit_pca([e.positions for e in episodes[:6]], num_modes=4)
-    red = [reduce_episode(e, pca, 6) for e in episodes[:6]]
-    w = make_windows(red, 5)
-    stats = compute_stats(w, [r.box_particles for r in red], 1 / 60)
-    torch.manual_seed(seed)
-    config = GNSConfig(**{**dict(num_modes=4, history=5, num_box_particles=6, latent=16,
-                                 mlp_hidden=12, type_embedding=4), **cfg})
-    model = LearnedModel(GNS(config, stats), pca, red[0].box_particles).double().eval()
-    with torch.no_grad():
-        for mod in model.gns.modules():
-            if isinstance(mod, torch.nn.LayerNorm):
-                mod.weight.uniform_(0.5, 1.5)
-                mod.bias.normal_(0.0, 0.5)
-    sel = np.linspace(0, len(w) - 1, 7).astype(int)
-    X = model.transition.stack(torch.tensor(w.z_hist[sel]), torch.tensor(w.box_hist[sel]))
-    return model, X.numpy(), w.u[sel] + 0.3
-
-
 ARCHITECTURES = [
     dict(activation="relu", mlp_layers=2, mp_steps=2),
     dict(activation="silu", mlp_layers=1, mp_steps=3, box_box_edges=True),
@@ -192,8 +164,8 @@ ARCHITECTURES = [
 
 
 @pytest.mark.parametrize("cfg", ARCHITECTURES)
-def test_other_architectures_float64(episodes, cfg):
-    model, X, u = _small_model(episodes, **cfg)
+def test_other_architectures_float64(make_small_model, cfg):
+    model, X, u = make_small_model(layernorm_noise=True, **cfg)
     g = NumpyGNS.from_model(model, np.float64)
     ref = _RefStep(model)(X, u)
     assert _accel_rel(g.step(X, u), ref, X, model) < 1e-10
@@ -238,8 +210,8 @@ def _drop_sum_over_senders(g: NumpyGNS, ws) -> None:  # noqa: ANN001
 
 @pytest.mark.parametrize("mutate", [_drop_edge_residual, _drop_node_residual, _drop_layer_norm,
                                     _drop_input_normalisation, _drop_sum_over_senders])
-def test_the_comparison_catches_a_mutated_network(episodes, mutate):
-    model, X, u = _small_model(episodes)
+def test_the_comparison_catches_a_mutated_network(make_small_model, mutate):
+    model, X, u = make_small_model(layernorm_noise=True)
     ref = _RefStep(model)(X, u)
     g = NumpyGNS.from_model(model, np.float64)
     assert _accel_rel(g.step(X, u), ref, X, model) < 1e-10
