@@ -3,18 +3,23 @@
 Both run in this one process on the same Taichi backend (CPU by default):
 1. particle-substeps per second of a minimal mpm88-style kernel (weakly compressible
    fluid, f32 atomics, one kernel launch per substep; written here, not imported) and of
-   the gran_sim solver (NGF and DP, batch 1) at 1000 and 8192 particles, with the ratio;
+   the gran_sim solver (NGF and DP, batch 1) at 1000 and 8192 particles, with the ratio.
+   The cases are timed in --rounds interleaved rounds (reference, then each solver case,
+   repeated) and the best rate of each is compared, so that a load change on a shared
+   machine between two cases does not decide the ratio; the per-round ratios are printed;
 2. wall time of one default-scene episode (96 frames, batch 1) and the batched throughput
    (episodes per minute at --batch episodes per launch), extrapolated to the 324-episode
    default design.
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/bench_sim.py [--arch cpu]
-       [--batch 16] [--frames 96] [--quick] [--apic]   (--apic: each solver case also with
-       the pure APIC transfer, flip_ratio = 0, to show the cost of the default FLIP blend)
+       [--batch 16] [--frames 96] [--rounds 3] [--quick] [--apic]
+       (--apic: each solver case also with the pure APIC transfer, flip_ratio = 0, to show
+       the cost of the default FLIP blend)
 """
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import taichi as ti
@@ -98,31 +103,40 @@ class Mpm88Reference:
             self.C[p] = new_C
 
 
-def _rate_reference(n: int, seconds: float) -> float:
+def _reference_timer(n: int) -> Callable[[float], float]:
+    """A function timing the mpm88-style kernel for `seconds` -> particle-substeps/s."""
     n_grid = max(16, int(round(128 * np.sqrt(n / 8192))))
     ref = Mpm88Reference(n, n_grid)
     for _ in range(20):
         ref.substep()
     ti.sync()
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        for _ in range(50):
-            ref.substep()
-        ti.sync()
-        steps += 50
-    return n * steps / (time.perf_counter() - t0)
+
+    def rate(seconds: float) -> float:
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            for _ in range(50):
+                ref.substep()
+            ti.sync()
+            steps += 50
+        return n * steps / (time.perf_counter() - t0)
+    return rate
 
 
-def _rate_solver(cfg: SimConfig, seconds: float, batch: int = 1) -> tuple[float, int]:
+def _solver_timer(cfg: SimConfig, batch: int = 1) -> tuple[Callable[[float], float], int]:
+    """A function timing whole frames of the solver for `seconds` -> particle-substeps/s,
+    and its substeps per frame."""
     sim = Simulator(cfg, batch=batch)
     sim.reset(0)
     sim.step(0.0)
-    frames, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        sim.step(0.0)
-        frames += 1
-    dt = time.perf_counter() - t0
-    return batch * cfg.scene.n_particles * sim.substeps * frames / dt, sim.substeps
+
+    def rate(seconds: float) -> float:
+        frames, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            sim.step(0.0)
+            frames += 1
+        dt = time.perf_counter() - t0
+        return batch * cfg.scene.n_particles * sim.substeps * frames / dt
+    return rate, sim.substeps
 
 
 def main() -> None:
@@ -130,28 +144,47 @@ def main() -> None:
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--frames", type=int, default=96)
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="interleaved timing rounds per case (best of them is reported)")
     ap.add_argument("--quick", action="store_true", help="shorter timing windows")
     ap.add_argument("--apic", action="store_true",
                     help="also time each case with the pure APIC transfer (flip_ratio = 0)")
     args = ap.parse_args()
+    if args.rounds < 1:
+        raise SystemExit(f"--rounds {args.rounds} is not allowed: must be >= 1")
     ensure_taichi(args.arch)
-    win = 2.0 if args.quick else 5.0
-    print(f"arch={args.arch}")
+    win = 1.0 if args.quick else 3.0
+    print(f"arch={args.arch}; {args.rounds} interleaved rounds of {win:.0f} s per case, "
+          "best rate of each case; ratio = best / best reference (per-round ratios in [])")
     for n in (1000, 8192):
-        ref = _rate_reference(n, win)
-        print(f"n={n:5d} mpm88-style reference: {ref / 1e6:6.2f} M particle-substeps/s")
+        cases: dict[str, tuple[Callable[[float], float], int]] = {}
         for mat in ("ngf", "dp"):
-            cfg = SimConfig.from_dict({"material": mat, "scene": {"n_particles": n}})
-            rate, sub = _rate_solver(cfg, win)
-            print(f"n={n:5d} gran_sim {mat:3s} (batch 1, {sub} substeps/frame): "
-                  f"{rate / 1e6:6.2f} M particle-substeps/s  ratio {rate / ref:5.2f}")
+            cases[mat] = _solver_timer(SimConfig.from_dict(
+                {"material": mat, "scene": {"n_particles": n}}))
             if args.apic:  # the same solver with the pure APIC transfer (flip_ratio = 0)
-                cfg0 = SimConfig.from_dict({"material": mat, "scene": {"n_particles": n},
-                                            "solver": {"flip_ratio": 0.0}})
-                rate0, _ = _rate_solver(cfg0, win)
-                print(f"n={n:5d} gran_sim {mat:3s} APIC (flip_ratio 0): "
-                      f"{rate0 / 1e6:6.2f} M particle-substeps/s  ratio {rate0 / ref:5.2f}  "
-                      f"(default / APIC {rate / rate0:4.2f})")
+                cases[mat + " APIC"] = _solver_timer(SimConfig.from_dict(
+                    {"material": mat, "scene": {"n_particles": n},
+                     "solver": {"flip_ratio": 0.0}}))
+        ref_timer = _reference_timer(n)
+        ref_rates: list[float] = []
+        rates: dict[str, list[float]] = {k: [] for k in cases}
+        for _ in range(args.rounds):  # interleaved: a load change hits every case alike
+            ref_rates.append(ref_timer(win))
+            for name, (timer, _sub) in cases.items():
+                rates[name].append(timer(win))
+        ref = max(ref_rates)
+        print(f"n={n:5d} mpm88-style reference: {ref / 1e6:6.2f} M particle-substeps/s")
+        for name, (_timer, sub) in cases.items():
+            best = max(rates[name])
+            per = " ".join(f"{r / q:4.2f}" for r, q in zip(rates[name], ref_rates))
+            extra = ""
+            if name.endswith("APIC"):
+                extra = f"  (default / APIC {max(rates[name.split()[0]]) / best:4.2f})"
+                label = f"gran_sim {name.split()[0]:3s} APIC (flip_ratio 0)"
+            else:
+                label = f"gran_sim {name:3s} (batch 1, {sub} substeps/frame)"
+            print(f"n={n:5d} {label}: {best / 1e6:6.2f} M particle-substeps/s  ratio "
+                  f"{best / ref:5.2f} [{per}]{extra}")
     cfg = SimConfig()
     sim = Simulator(cfg)
     sim.reset(0)

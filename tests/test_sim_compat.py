@@ -24,14 +24,15 @@ def test_presets_resimulate_bit_for_bit():
     measured cross-host rounding spread (bounds above), with a warning naming both hosts."""
     from gran_ddp.targets import PRESETS, load_target
     from gran_eval.target_baselines import simulate_baselines
-    from gran_sim.version import host_signature, simulator_version
+    from gran_sim.version import host_signature, is_compatible, simulator_version
 
     targets = [load_target(p) for p in PRESETS]
     res = simulate_baselines(targets, batch_size=2)
     here = host_signature()
     for t in targets:
         made = t.meta["simulator"]
-        assert made["sim_version"] == simulator_version(), (t.name, made["sim_version"])
+        assert is_compatible(made["sim_version"]), (t.name, made["sim_version"],
+                                                    simulator_version())
         r = res[t.name]
         init, own = r["initial_frames_max_dev"], r["own_motion"]["max_dev"]
         if made.get("host") == here:

@@ -32,7 +32,7 @@ from gran_common.files import write_json_atomic
 
 from .config import SimConfig
 from .design import EpisodeSpec
-from .version import simulator_version
+from .version import is_compatible, simulator_version
 
 MANIFEST_VERSION = 1
 
@@ -145,7 +145,7 @@ def check_compatible(out: Path, cfg: SimConfig, design: str) -> None:
         raise ValueError(f"{out} holds a dataset of design {old.get('design')!r} with config "
                          f"hash {old.get('config_hash')}; this run is design {design!r} with "
                          f"hash {config_hash(cfg)}. Use another --out or the same settings.")
-    if old.get("sim_version") != simulator_version():
+    if not is_compatible(old.get("sim_version")):
         raise ValueError(f"{out} holds a dataset of simulator {old.get('sim_version')!r}; this "
                          f"simulator is {simulator_version()!r}. Use another --out.")
 

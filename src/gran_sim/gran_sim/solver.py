@@ -50,7 +50,7 @@ import taichi as ti
 
 from .config import ConfigError, SimConfig, elastic_moduli, substep_plan
 from .materials import dp_project, kirchhoff, mc_plane_project, ngf_update
-from .ti_backend import ensure_taichi
+from .ti_backend import ensure_taichi, single_cpu_thread
 
 # Fixed-point grid accumulators (integer atomics: order-independent, hence deterministic).
 # Mass: weight * 2^24 in the low 30 bits, the dense-particle (NGF) part in the bits above.
@@ -260,6 +260,10 @@ class Simulator:
         self.vol0 = sc.particle_volume
         self.mu_w = float(sc.wall_friction)
         self.flip = float(cfg.solver.flip_ratio)
+        # one CPU thread: P2G, grid update and G2P as serial loops (no task dispatch; the P2G
+        # with plain, non-atomic integer additions); the fixed-point sums are exact and no
+        # other arithmetic changes, so the result is the same bit for bit
+        self.serial_loops = single_cpu_thread()
         self.gravity = float(sc.gravity)
         self.stress_coef = self.dt * 4.0 * self.inv_dx ** 2 / self.rho0
         self.is_ngf = cfg.material == "ngf"
@@ -336,7 +340,8 @@ class Simulator:
     # ------------------------------------------------------------------ kernels
     @ti.func
     def _p2g(self):
-        for b, p in self.x:
+        ti.loop_config(serialize=self.serial_loops)
+        for b, p in ti.ndrange(self.batch, self.n):
             X = self.x[b, p] * self.inv_dx
             base = ti.cast(ti.floor(X - 0.5), ti.i32)
             fx = X - ti.cast(base, ti.f32)
@@ -372,7 +377,8 @@ class Simulator:
 
     @ti.func
     def _grid(self):
-        for b, i, j in self.gm:
+        ti.loop_config(serialize=self.serial_loops)
+        for b, i, j in ti.ndrange(self.batch, self.nx, self.ny):
             packed_m = self.gm[b, i, j]
             mi = packed_m & ti.i64((1 << MASS_BITS) - 1)
             v = ti.Vector([0.0, 0.0])
@@ -411,7 +417,7 @@ class Simulator:
 
     @ti.func
     def _laplacian(self):
-        for b, i, j in self.gg:
+        for b, i, j in self.gg:  # struct-for: a range-for here rounds differently (FMA)
             c = self.gg[b, i, j]
             lap = 0.0
             if c >= 0.0:
@@ -430,7 +436,8 @@ class Simulator:
 
     @ti.func
     def _g2p(self):
-        for b, p in self.x:
+        ti.loop_config(serialize=self.serial_loops)
+        for b, p in ti.ndrange(self.batch, self.n):
             X = self.x[b, p] * self.inv_dx
             base = ti.cast(ti.floor(X - 0.5), ti.i32)
             fx = X - ti.cast(base, ti.f32)

@@ -23,9 +23,12 @@ SIM_MODULES = ("solver.py", "materials.py", "config.py")
 # run). A version enters only with a check: test_version.py re-simulates the committed
 # preset targets, made by that code, from their own motion and requires equality.
 COMPATIBLE_VERSIONS: dict[str, str] = {
-    # none: gran_sim-d08de9fa2f5c and gran_sim-656a2234978b (pure APIC by default, the
-    # FLIP blend an option) made the data of the models before; this version's default
-    # blend solver.flip_ratio = 0.99 changes every simulation
+    # (gran_sim-d08de9fa2f5c and gran_sim-656a2234978b, pure APIC by default, made the data
+    # of the models before the FLIP blend; the blend changes every simulation: not listed)
+    "gran_sim-470bb3655d6c": "the FLIP blend 0.99 with a parallel P2G; the P2G now runs as "
+                             "a serial loop of plain integer additions on one CPU thread "
+                             "(exact fixed-point sums: the same bits; test_version.py and "
+                             "tests/test_sim_compat.py check it)",
 }
 
 

@@ -86,6 +86,45 @@ def test_determinism_bitwise():
     assert not np.array_equal(sim.step(0.0).positions, runs[0][0])
 
 
+_THREADS_SCRIPT = """
+import hashlib, sys
+import numpy as np
+from gran_sim.config import SimConfig
+from gran_sim.solver import Simulator
+h = hashlib.sha256()
+for mat in ("ngf", "dp"):
+    cfg = SimConfig.from_dict({"material": mat, "scene": {"n_particles": 200,
+                                                          "box_width": 0.3}})
+    sim = Simulator(cfg, batch=2, widths=[0.25, 0.3])
+    sim.reset([3, 4])
+    for a in (0.0, 6.0, 6.0, -9.0, 2.0):
+        f = sim.step([a, -a])
+    for arr in (f.positions, f.velocities, sim.J.to_numpy(), sim.Fe.to_numpy()):
+        h.update(np.ascontiguousarray(arr).tobytes())
+print(sim.serial_loops, h.hexdigest())
+"""
+
+
+def test_serial_loops_are_bitwise_the_parallel_ones():
+    """On one CPU thread every stage runs as a serial loop (the P2G with plain integer
+    additions), on more threads as a parallel loop (the P2G with atomic ones); the
+    fixed-point sums are exact, so both give the same bits (NGF and DP, a batch of two
+    widths, accelerated box)."""
+    import os
+    import subprocess
+    import sys
+
+    out = {}
+    for threads in ("1", "2"):
+        env = dict(os.environ, GRAN_TAICHI_THREADS=threads)
+        r = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT], env=env, timeout=300,
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[threads] = r.stdout.split()[-2:]
+    assert out["1"][0] == "True" and out["2"][0] == "False", out
+    assert out["1"][1] == out["2"][1], out
+
+
 def test_batch_matches_single():
     cfg = tiny("dp")
     single = Simulator(cfg, widths=[0.3])
