@@ -12,9 +12,10 @@ Both run in this one process on the same Taichi backend (CPU by default):
    default design.
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/bench_sim.py [--arch cpu]
-       [--batch 16] [--frames 96] [--rounds 3] [--quick] [--apic]
+       [--batch 16] [--frames 96] [--rounds 3] [--quick] [--apic] [--parallel]
        (--apic: each solver case also with the pure APIC transfer, flip_ratio = 0, to show
-       the cost of the default FLIP blend)
+       the cost of the default FLIP blend; --parallel: also with the parallel loops and
+       atomic P2G of a multi-threaded run, the solver before the serial one-thread loops)
 """
 
 import argparse
@@ -122,10 +123,15 @@ def _reference_timer(n: int) -> Callable[[float], float]:
     return rate
 
 
-def _solver_timer(cfg: SimConfig, batch: int = 1) -> tuple[Callable[[float], float], int]:
+def _solver_timer(cfg: SimConfig, batch: int = 1,
+                  parallel_loops: bool = False) -> tuple[Callable[[float], float], int]:
     """A function timing whole frames of the solver for `seconds` -> particle-substeps/s,
-    and its substeps per frame."""
+    and its substeps per frame. parallel_loops: compile the substep with the parallel loops
+    (atomic P2G) that a multi-threaded run uses, the solver's only path before the serial
+    loops (same bits; the kernels compile per instance, at the first step)."""
     sim = Simulator(cfg, batch=batch)
+    if parallel_loops:
+        sim.serial_loops = False
     sim.reset(0)
     sim.step(0.0)
 
@@ -149,6 +155,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="shorter timing windows")
     ap.add_argument("--apic", action="store_true",
                     help="also time each case with the pure APIC transfer (flip_ratio = 0)")
+    ap.add_argument("--parallel", action="store_true",
+                    help="also time each default case with the parallel loops (atomic P2G)")
     args = ap.parse_args()
     if args.rounds < 1:
         raise SystemExit(f"--rounds {args.rounds} is not allowed: must be >= 1")
@@ -161,6 +169,9 @@ def main() -> None:
         for mat in ("ngf", "dp"):
             cases[mat] = _solver_timer(SimConfig.from_dict(
                 {"material": mat, "scene": {"n_particles": n}}))
+            if args.parallel:  # the same solver with the loops of a multi-threaded run
+                cases[mat + " parallel"] = _solver_timer(SimConfig.from_dict(
+                    {"material": mat, "scene": {"n_particles": n}}), parallel_loops=True)
             if args.apic:  # the same solver with the pure APIC transfer (flip_ratio = 0)
                 cases[mat + " APIC"] = _solver_timer(SimConfig.from_dict(
                     {"material": mat, "scene": {"n_particles": n},
@@ -181,6 +192,9 @@ def main() -> None:
             if name.endswith("APIC"):
                 extra = f"  (default / APIC {max(rates[name.split()[0]]) / best:4.2f})"
                 label = f"gran_sim {name.split()[0]:3s} APIC (flip_ratio 0)"
+            elif name.endswith("parallel"):
+                extra = f"  (serial / parallel {max(rates[name.split()[0]]) / best:4.2f})"
+                label = f"gran_sim {name.split()[0]:3s} parallel loops (atomic P2G)"
             else:
                 label = f"gran_sim {name:3s} (batch 1, {sub} substeps/frame)"
             print(f"n={n:5d} {label}: {best / 1e6:6.2f} M particle-substeps/s  ratio "
