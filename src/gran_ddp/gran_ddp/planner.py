@@ -82,6 +82,12 @@ class PlannerConfig:
     al_inner_iterations: int = 4          # line-search cap of one inner solve
     al_penalty_init: float = 1.0e3        # mu_0 [cost units per (m/s)^2 or m^2]
     al_penalty_scaling: float = 10.0      # phi
+    # Penalty of the MPC re-plans' augmented Lagrangian (gran_ddp.rti ticks); None: the first
+    # plan's final penalty (at least al_penalty_init), as a re-plan continues its solve.
+    # bench/mpc_trace.py shows why it matters: with the first plan's 1e6 on example1, one
+    # tick whose plan misses |v_N| by 0.1 m/s costs ~100x the shape term, and the following
+    # ticks trade the shape for the terminal speed (predicted terminal error 9 -> 21 mm).
+    mpc_al_penalty: float | None = None
     # Starts of a full plan besides the zero command when no U0 is given (gran_ddp.plan_starts):
     # the library's commands with the lowest model-rollout cost, each refined like the zero
     # start; the plan with the lowest cost among those within constraint_tol is kept. 0: the
@@ -114,6 +120,10 @@ class PlannerConfig:
                                               > 2 * self.constraint_tol):
             raise ValueError(f"workspace [{w.workspace_min_x}, {w.workspace_max_x}] m must be "
                              f"wider than 2 constraint_tol = {2 * self.constraint_tol} m")
+        if self.mpc_al_penalty is not None and not (np.isfinite(self.mpc_al_penalty)
+                                                    and self.mpc_al_penalty > 0):
+            raise ValueError(f"mpc_al_penalty = {self.mpc_al_penalty} must be finite and > 0, "
+                             "or None (the first plan's penalty)")
         if self.mpc_control_weight is not None and not (
                 np.isfinite(self.mpc_control_weight) and self.mpc_control_weight >= 0):
             raise ValueError(f"mpc_control_weight = {self.mpc_control_weight} must be finite "
@@ -283,8 +293,9 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
             cache[key] = (cost, w_change)
         if constraints is not None:
             stage, terminal = al_ilqr.shift_multipliers(warm, shift, horizon)
-            cost = al_ilqr.AugmentedCost(cost, constraints, stage, terminal,
-                                         max(warm.penalty, cfg.al_penalty_init))
+            mu = (max(warm.penalty, cfg.al_penalty_init) if cfg.mpc_al_penalty is None
+                  else cfg.mpc_al_penalty)
+            cost = al_ilqr.AugmentedCost(cost, constraints, stage, terminal, mu)
         return cost, w_change
 
     return factory

@@ -41,10 +41,10 @@ MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
     "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "plan_starts",
-    "mpc_plan_starts", "rti_pipeline", "rti_iterations")
+    "mpc_plan_starts", "mpc_al_penalty", "rti_pipeline", "rti_iterations")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
 PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
-                 "plan_starts", "mpc_plan_starts")
+                 "plan_starts", "mpc_plan_starts", "mpc_al_penalty")
 # ClosedLoopController options (values checked and converted by _controller_value)
 CONTROLLER_NAMES = ("rti_pipeline", "rti_iterations")
 

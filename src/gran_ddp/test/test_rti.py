@@ -234,3 +234,25 @@ def test_mpc_cost_factory_follows_the_control_weight_schedule(setup):
     Rs = {float(getattr(c, "base", c).R[0, 0]) for c, _ in
           (const(x0, h, cfg.horizon - h) for h in (cfg.horizon, 8, 1))}
     assert Rs == {cfg.weights.control}
+
+
+def test_mpc_al_penalty_sets_the_re_plans_penalty(setup):
+    """mpc_al_penalty None: the re-plans continue with the first plan's final penalty (at
+    least al_penalty_init); a value replaces it in every tick's augmented Lagrangian; a
+    non-positive or non-finite one is refused."""
+    from dataclasses import replace
+
+    from gran_ddp.al_ilqr import AugmentedCost
+
+    model, target, cfg, res, _ = setup
+    x0 = res.X[0]
+    cost, _ = mpc_cost_factory(model, target, cfg, res)(x0, cfg.horizon, 0)
+    assert isinstance(cost, AugmentedCost)
+    assert cost.mu == max(res.penalty, cfg.al_penalty_init)
+    low = replace(cfg, mpc_al_penalty=7.5)
+    for h in (cfg.horizon, 4):
+        cost, _ = mpc_cost_factory(model, target, low, res)(x0, h, cfg.horizon - h)
+        assert cost.mu == 7.5
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="mpc_al_penalty"):
+            PlannerConfig(mpc_al_penalty=bad)

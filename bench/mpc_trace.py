@@ -1,0 +1,104 @@
+"""Tick-by-tick trace of an MPC closed loop: where the plan loses the target (diagnosis).
+
+Runs one in-process closed loop (gran_ddp.inprocess_loop, the node graph's pieces) of the
+given mode and records, for every real-time iteration tick of gran_ddp.rti:
+- the model's predicted terminal error of the tick's plan against the target (RMSE, full
+  space after the PCA reconstruction, mm): what the planner believes it will reach;
+- the tick's cost (augmented Lagrangian with the hard constraints) and the chosen step size
+  alpha (0 = the shifted previous plan under its own feedback);
+- the augmented-Lagrangian penalty mu of the tick, and the largest violation of the task's
+  hard constraints along the plan: |v_N| above the terminal speed (m/s) and the box beyond
+  the workspace at any step (m).
+
+Usage (the closed loop itself prints A-D at the end):
+  PYTHONPATH=... python bench/mpc_trace.py --model models/reference --target example1 \\
+      [--mode mpc] [--json bench/results/mpc_trace_example1.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--target", required=True, help="preset name or target .npz")
+    ap.add_argument("--mode", default="mpc", choices=("mpc",))
+    ap.add_argument("--json", default=None, help="write the trace here")
+    args = ap.parse_args()
+
+    from gran_common.threads import apply_thread_policy
+    apply_thread_policy(1)
+    import gran_ddp.rti as rti
+    from gran_ddp.al_ilqr import AugmentedCost
+    from gran_ddp.inprocess_loop import run_closed_loop
+    from gran_ddp.planner import PlannerConfig
+    from gran_ddp.targets import load_target
+    from gran_model.model_io import load_model
+
+    model = load_model(args.model)
+    target = load_target(args.target)
+    layout = model.transition.layout
+
+    def predicted_mm(X: np.ndarray) -> float:
+        z = np.asarray(X[-1])[layout.reduced_slice(-1)].reshape(-1, 2)
+        q = np.asarray(model.pca.reconstruct(z)).reshape(-1, 2)
+        return 1e3 * float(np.sqrt(np.mean(np.sum((q - target.positions) ** 2, -1))))
+
+    ticks: list[dict] = []
+    original_tick = rti.RealTimeIteration.tick
+
+    def traced_tick(self, step, x, u_prev=0.0):  # noqa: ANN001, ANN202
+        captured: dict = {}
+        factory = self.cost_factory
+
+        def capture(x0, horizon, shift):  # noqa: ANN001, ANN202
+            cost, w = factory(x0, horizon, shift)
+            captured["cost"] = cost
+            return cost, w
+        self.cost_factory = capture
+        try:
+            res = original_tick(self, step, x, u_prev)
+        finally:
+            self.cost_factory = factory
+        if res is None:
+            return res
+        X = np.asarray(res.X)[:, :model.state_dim]
+        row = {"step": int(step), "horizon": int(len(res.U)),
+               "predicted_terminal_mm": predicted_mm(X), "cost": float(res.cost),
+               "alpha": float(res.alpha_history[-1]), "u0": float(res.U[0, 0])}
+        cost = captured.get("cost")
+        if isinstance(cost, AugmentedCost):
+            row["penalty_mu"] = cost.mu
+            for con in cost.constraints.terminal:
+                row[f"terminal_{con.name or 'c'}_max"] = float(con.value(X[-1:]).max())
+            for con in cost.constraints.stage:
+                row[f"stage_{con.name or 'c'}_max"] = float(con.value(X[1:]).max())
+        ticks.append(row)
+        return res
+
+    rti.RealTimeIteration.tick = traced_tick
+    try:
+        result = run_closed_loop(model, target, PlannerConfig(), mode=args.mode)
+    finally:
+        rti.RealTimeIteration.tick = original_tick
+    summary = result.summary()
+    keys = [k for k in ticks[0] if k not in ("step", "horizon")] if ticks else []
+    print(" step  N  " + "  ".join(f"{k:>24s}" for k in keys))
+    for row in ticks:
+        print(f"{row['step']:5d} {row['horizon']:3d}  "
+              + "  ".join(f"{row[k]:24.4g}" for k in keys))
+    print(json.dumps(summary))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"closed_loop": summary, "model": args.model,
+                                               "target": args.target, "ticks": ticks},
+                                              indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
