@@ -145,6 +145,11 @@ def _solver_timer(cfg: SimConfig, batch: int = 1,
     return rate, sim.substeps
 
 
+# variant case -> (its label, the name of the default-over-variant ratio)
+VARIANTS = {"APIC": ("APIC (flip_ratio 0)", "default / APIC"),
+            "parallel": ("parallel loops (atomic P2G)", "serial / parallel")}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="cpu")
@@ -167,11 +172,10 @@ def main() -> None:
     for n in (1000, 8192):
         cases: dict[str, tuple[Callable[[float], float], int]] = {}
         for mat in ("ngf", "dp"):
-            cases[mat] = _solver_timer(SimConfig.from_dict(
-                {"material": mat, "scene": {"n_particles": n}}))
+            cfg = SimConfig.from_dict({"material": mat, "scene": {"n_particles": n}})
+            cases[mat] = _solver_timer(cfg)
             if args.parallel:  # the same solver with the loops of a multi-threaded run
-                cases[mat + " parallel"] = _solver_timer(SimConfig.from_dict(
-                    {"material": mat, "scene": {"n_particles": n}}), parallel_loops=True)
+                cases[mat + " parallel"] = _solver_timer(cfg, parallel_loops=True)
             if args.apic:  # the same solver with the pure APIC transfer (flip_ratio = 0)
                 cases[mat + " APIC"] = _solver_timer(SimConfig.from_dict(
                     {"material": mat, "scene": {"n_particles": n},
@@ -188,15 +192,13 @@ def main() -> None:
         for name, (_timer, sub) in cases.items():
             best = max(rates[name])
             per = " ".join(f"{r / q:4.2f}" for r, q in zip(rates[name], ref_rates))
-            extra = ""
-            if name.endswith("APIC"):
-                extra = f"  (default / APIC {max(rates[name.split()[0]]) / best:4.2f})"
-                label = f"gran_sim {name.split()[0]:3s} APIC (flip_ratio 0)"
-            elif name.endswith("parallel"):
-                extra = f"  (serial / parallel {max(rates[name.split()[0]]) / best:4.2f})"
-                label = f"gran_sim {name.split()[0]:3s} parallel loops (atomic P2G)"
+            mat, _, variant = name.partition(" ")
+            if variant:  # a variant beside the default case of its material
+                what, vs = VARIANTS[variant]
+                label = f"gran_sim {mat:3s} {what}"
+                extra = f"  ({vs} {max(rates[mat]) / best:4.2f})"
             else:
-                label = f"gran_sim {name:3s} (batch 1, {sub} substeps/frame)"
+                label, extra = f"gran_sim {mat:3s} (batch 1, {sub} substeps/frame)", ""
             print(f"n={n:5d} {label}: {best / 1e6:6.2f} M particle-substeps/s  ratio "
                   f"{best / ref:5.2f} [{per}]{extra}")
     cfg = SimConfig()

@@ -1,7 +1,7 @@
 """Tick-by-tick trace of an MPC closed loop: where the plan loses the target (diagnosis).
 
-Runs one in-process closed loop (gran_ddp.inprocess_loop, the node graph's pieces) of the
-given mode and records, for every real-time iteration tick of gran_ddp.rti:
+Runs one in-process MPC closed loop (gran_ddp.inprocess_loop, the node graph's pieces) and
+records, for every real-time iteration tick of gran_ddp.rti:
 - the model's predicted terminal error of the tick's plan against the target (RMSE, full
   space after the PCA reconstruction, mm): what the planner believes it will reach;
 - the tick's cost (augmented Lagrangian with the hard constraints) and the chosen step size
@@ -12,7 +12,7 @@ given mode and records, for every real-time iteration tick of gran_ddp.rti:
 
 Usage (the closed loop itself prints A-D at the end):
   PYTHONPATH=... python bench/mpc_trace.py --model models/reference --target example1 \\
-      [--mode mpc] [--json bench/results/mpc_trace_example1.json]
+      [--json bench/results/mpc_trace_example1.json]
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True)
     ap.add_argument("--target", required=True, help="preset name or target .npz")
-    ap.add_argument("--mode", default="mpc", choices=("mpc",))
     ap.add_argument("--json", default=None, help="write the trace here")
     args = ap.parse_args()
 
@@ -39,6 +38,7 @@ def main() -> None:
     from gran_ddp.inprocess_loop import run_closed_loop
     from gran_ddp.planner import PlannerConfig
     from gran_ddp.targets import load_target
+    from gran_eval.metrics import rmse
     from gran_model.model_io import load_model
 
     model = load_model(args.model)
@@ -46,9 +46,8 @@ def main() -> None:
     layout = model.transition.layout
 
     def predicted_mm(X: np.ndarray) -> float:
-        z = np.asarray(X[-1])[layout.reduced_slice(-1)].reshape(-1, 2)
-        q = np.asarray(model.pca.reconstruct(z)).reshape(-1, 2)
-        return 1e3 * float(np.sqrt(np.mean(np.sum((q - target.positions) ** 2, -1))))
+        q = model.pca.reconstruct(layout.unstack(X[-1])[0][-1])  # newest frame [P, 2]
+        return 1e3 * rmse(q, target.positions)
 
     ticks: list[dict] = []
     original_tick = rti.RealTimeIteration.tick
@@ -84,7 +83,7 @@ def main() -> None:
 
     rti.RealTimeIteration.tick = traced_tick
     try:
-        result = run_closed_loop(model, target, PlannerConfig(), mode=args.mode)
+        result = run_closed_loop(model, target, PlannerConfig(), mode="mpc")
     finally:
         rti.RealTimeIteration.tick = original_tick
     summary = result.summary()

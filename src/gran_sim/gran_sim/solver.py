@@ -417,7 +417,7 @@ class Simulator:
 
     @ti.func
     def _laplacian(self):
-        for b, i, j in self.gg:  # struct-for: a range-for here rounds differently (FMA)
+        for b, i, j in self.gg:  # struct-for: a range-for here rounds differently (measured)
             c = self.gg[b, i, j]
             lap = 0.0
             if c >= 0.0:

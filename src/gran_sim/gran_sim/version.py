@@ -20,14 +20,14 @@ SIM_MODULES = ("solver.py", "materials.py", "config.py")
 
 # Earlier versions whose simulations this code reproduces bit for bit with their configs
 # (the hash is conservative: it changes with any code, also code a default config does not
-# run). A version enters only with a check: test_version.py re-simulates the committed
-# preset targets, made by that code, from their own motion and requires equality.
+# run). A version enters only with a check: tests/test_sim_compat.py re-simulates the
+# committed preset targets, made by that code, from their own motion and requires equality.
 COMPATIBLE_VERSIONS: dict[str, str] = {
     # (gran_sim-d08de9fa2f5c and gran_sim-656a2234978b, pure APIC by default, made the data
     # of the models before the FLIP blend; the blend changes every simulation: not listed)
     "gran_sim-470bb3655d6c": "the FLIP blend 0.99 with a parallel P2G; the P2G now runs as "
                              "a serial loop of plain integer additions on one CPU thread "
-                             "(exact fixed-point sums: the same bits; test_version.py and "
+                             "(exact fixed-point sums: the same bits; test_solver.py and "
                              "tests/test_sim_compat.py check it)",
 }
 

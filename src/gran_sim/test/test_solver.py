@@ -106,9 +106,9 @@ print(sim.serial_loops, h.hexdigest())
 
 
 def test_serial_loops_are_bitwise_the_parallel_ones():
-    """On one CPU thread every stage runs as a serial loop (the P2G with plain integer
-    additions), on more threads as a parallel loop (the P2G with atomic ones); the
-    fixed-point sums are exact, so both give the same bits (NGF and DP, a batch of two
+    """On one CPU thread the P2G, grid update and G2P run as serial loops (the P2G with
+    plain integer additions), on more threads as parallel loops (the P2G with atomic ones);
+    the fixed-point sums are exact, so both give the same bits (NGF and DP, a batch of two
     widths, accelerated box)."""
     import os
     import subprocess
