@@ -33,13 +33,19 @@ m/s; test_box_guard's wall-seeking runs with rounding noise). Only a box that is
 even on the bare workspace is pushed back at u_max. Plain Python floats; the
 controller applies it to every planned command (open loop, feedback, MPC) and reports how
 often it acted.
+
+:class:`RolloutSpeedClip` is the terminal-speed part of the guard on batched stacked states:
+the MPC re-plans (gran_ddp.rti, ``PlannerConfig.mpc_guarded_rollouts``) clip their rollouts
+with it, so that a plan predicts the braking that execution will apply.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-__all__ = ["BoxGuard", "GuardResult", "braking_extent"]
+import numpy as np
+
+__all__ = ["BoxGuard", "GuardResult", "RolloutSpeedClip", "braking_extent", "reachable_speed"]
 
 
 def _frame_extent(b: float, v: float, a: float, T: float) -> tuple[float, float, float, float]:
@@ -70,6 +76,14 @@ def braking_extent(b: float, v: float, u_max: float, T: float,
             v = 0.0
         lo, hi = min(lo, flo), max(hi, fhi)
     return lo, hi
+
+
+def reachable_speed(terminal_speed: float, margin_v: float, remaining: np.ndarray | int,
+                    T: float, u_max: float) -> np.ndarray:
+    """The largest |v'| [m/s] after this command from which the box can still end within
+    ``terminal_speed - margin_v`` with ``remaining`` >= 1 commands left, this one included:
+    ``terminal_speed - margin_v + (remaining - 1) T u_max`` (elementwise)."""
+    return terminal_speed - margin_v + (np.asarray(remaining, dtype=np.float64) - 1) * T * u_max
 
 
 @dataclass(frozen=True)
@@ -171,8 +185,18 @@ class BoxGuard:
         left including this one; None if there is no terminal constraint."""
         if self.terminal_speed is None:
             return None
-        c = self.terminal_speed - self.margin_v + (remaining - 1) * self.T * self.u_max
+        c = float(reachable_speed(self.terminal_speed, self.margin_v, remaining, self.T,
+                                  self.u_max))
         return ((-c - v) / self.T, (c - v) / self.T)
+
+    def speed_clip(self, newest: int, previous: int) -> RolloutSpeedClip | None:
+        """This guard's terminal-speed interval for batched rollouts of stacked states whose
+        box coordinates p_x of the newest and the previous frame sit at indices ``newest``
+        and ``previous`` (gran_model.stacked_state); None without a terminal speed."""
+        if self.terminal_speed is None:
+            return None
+        return RolloutSpeedClip(newest, previous, self.T, self.u_max, self.terminal_speed,
+                                self.margin_v)
 
     # -- the projection ------------------------------------------------------------------
     def apply(self, a: float, b: float, v: float, remaining: int) -> GuardResult:
@@ -211,3 +235,47 @@ class BoxGuard:
                 if target != out:
                     out, active = target, "terminal_speed"
         return GuardResult(out, out != float(a), active)
+
+
+@dataclass(frozen=True)
+class RolloutSpeedClip:
+    """The guard's terminal-speed interval (:meth:`BoxGuard.terminal_interval`) on batched
+    stacked states, for the planner's policy rollouts (gran_ddp.rti): a rollout then predicts
+    the braking the guard will apply at execution instead of a final speed the executed
+    commands never reach. Command t of an N-step rollout is clipped to
+    ``[(-c_t - v_t) / T, (c_t - v_t) / T]`` with ``c_t`` = :func:`reachable_speed` of the
+    ``N - t`` commands left and ``v_t = (x[newest] - x[previous]) / T`` (exact for the box
+    coordinate, gran_model.stacked_state), and then to |u| <= ``u_max`` (the guard's
+    priority). The workspace part of the guard is not included (its bisections are per
+    sample); the planner's workspace constraint stays in the cost."""
+
+    newest: int  # index of p_x of the newest frame in the stacked state
+    previous: int  # index of p_x of the frame before it
+    T: float  # frame time [s]
+    u_max: float  # [m/s^2]
+    terminal_speed: float  # [m/s]
+    margin_v: float = 2e-3  # [m/s]
+
+    def __post_init__(self) -> None:
+        if not (self.T > 0 and self.u_max > 0):
+            raise ValueError(f"T = {self.T} s and u_max = {self.u_max} m/s^2 must be > 0")
+        if not self.terminal_speed > self.margin_v:
+            raise ValueError(f"terminal_speed = {self.terminal_speed} m/s must exceed "
+                             f"margin_v = {self.margin_v} m/s")
+        if self.newest < 0 or self.previous < 0 or self.newest == self.previous:
+            raise ValueError(f"newest = {self.newest} and previous = {self.previous} must be "
+                             f"two different state indices >= 0")
+
+    def reach(self, N: int) -> np.ndarray:
+        """``c_t`` [N] (m/s) of the commands t = 0..N-1 of an N-step rollout."""
+        if N < 1:
+            raise ValueError(f"N = {N} must be >= 1")
+        return reachable_speed(self.terminal_speed, self.margin_v, np.arange(N, 0, -1),
+                               self.T, self.u_max)
+
+    def clip(self, u: np.ndarray, x: np.ndarray, c: float) -> np.ndarray:
+        """Commands ``u`` [S, 1] (m/s^2) of states ``x`` [S, n] clipped for reach ``c``."""
+        v = (x[:, self.newest] - x[:, self.previous]) / self.T
+        lo = ((-c - v) / self.T)[:, None]
+        hi = ((c - v) / self.T)[:, None]
+        return np.clip(np.minimum(np.maximum(u, lo), hi), -self.u_max, self.u_max)

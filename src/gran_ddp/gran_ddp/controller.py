@@ -172,11 +172,17 @@ class ClosedLoopController:
         if self.mode is ExecutionMode.MPC and self.mpc_scheme == "rti":
             from gran_ddp.ilqr import ILQROptions
             from gran_ddp.planner import mpc_cost_factory
-            from gran_ddp.rti import RealTimeIteration
+            from gran_ddp.rti import RealTimeIteration, RTIOptions
 
+            clip = None
+            if self.cfg.mpc_guarded_rollouts:
+                lay = self.system.layout
+                clip = make_box_guard(self.cfg, self.dt).speed_clip(lay.box_x_index(-1),
+                                                                     lay.box_x_index(-2))
             self.rti = RealTimeIteration(
                 self.system, mpc_cost_factory(self.model, target, self.cfg, result),
-                ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max))
+                ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max),
+                RTIOptions(speed_clip=clip, open_loop_shift=self.cfg.mpc_open_loop_shift))
             self.rti.reset(result, start_step)
         self.guard = self._make_guard()  # from the cfg of this plan
         self.guard_counts.clear()

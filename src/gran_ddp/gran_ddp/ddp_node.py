@@ -83,6 +83,13 @@ SPECS = [
               "thread beside the plant; the next state's command is then the prepared plan's "
               "feedback law (same commands whatever the timing; gran_ddp.controller; false: "
               "each tick from the measured state, after it arrives)"),
+    ParamSpec("mpc_guarded_rollouts", False, "MPC: clip the ticks' rollouts with the box "
+              "guard's terminal-speed interval (PlannerConfig.mpc_guarded_rollouts; measured on "
+              "the tuning targets, not the default)"),
+    ParamSpec("mpc_open_loop_shift", False, "MPC: a tick also rolls out the shifted plan open "
+              "loop after its first command and keeps it when it costs least "
+              "(PlannerConfig.mpc_open_loop_shift; measured on the tuning targets, not the "
+              "default)"),
     ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),
 ]
 
@@ -139,7 +146,9 @@ def main(args: list[str] | None = None) -> int:
                               mpc_plan_starts=self.p["mpc_plan_starts"],
                               mpc_control_weight=self.p["mpc_control_weight"],
                               feedback_gain=self.p["feedback_gain"],
-                              max_feedback=self.p["max_feedback"] or None),
+                              max_feedback=self.p["max_feedback"] or None,
+                              mpc_guarded_rollouts=self.p["mpc_guarded_rollouts"],
+                              mpc_open_loop_shift=self.p["mpc_open_loop_shift"]),
                 control=self.p["control_weight"])
             self.ctrl = self.make_controller(self.model, self.p["mode"])
             self.pub_cmd = self.create_publisher(BoxCommand, topics.BOX_COMMAND,

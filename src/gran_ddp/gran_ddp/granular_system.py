@@ -235,21 +235,27 @@ class GranularSystem:
     def rollout_policy(
         self, X_bar: np.ndarray, U_bar: np.ndarray, k: np.ndarray, K: np.ndarray,
         alphas: np.ndarray, lower: np.ndarray | None, upper: np.ndarray | None,
+        speed_clip: tuple[int, int, float, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Line-search rollouts of :func:`gran_ddp.ilqr.solve` for all ``alphas`` [S] at once.
 
         ``u_t = clip(U_bar_t + alpha k_t + K_t (x_t - X_bar_t), lower, upper)``; ``X_bar``
         [N+1, n + e] may carry e = 1 extra column, the previous control (the control-change
-        augmentation), whose new value is ``u_t``. Returns ``(X [S, N+1, n+e], U [S, N, 1])``
-        float64, or None without a fast path (then the solver steps with :meth:`f_batch`).
+        augmentation), whose new value is ``u_t``. ``speed_clip``: the box guard's
+        terminal-speed interval applied before the bounds
+        (:func:`gran_model.stacked_state.check_speed_clip`). Returns ``(X [S, N+1, n+e],
+        U [S, N, 1])`` float64, or None without a fast path (then the solver steps with
+        :meth:`f_batch`).
         """
         if self.fast is None:
             return None
         lo = -np.inf if lower is None else float(np.asarray(lower).reshape(-1)[0])
         hi = np.inf if upper is None else float(np.asarray(upper).reshape(-1)[0])
-        if self.forward is not None:
-            return self.forward.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi)
-        return self.fast.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi)
+        path = self.forward if self.forward is not None else self.fast
+        if speed_clip is None:
+            return path.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi)
+        return path.rollout_policy(X_bar, U_bar, k, K, np.asarray(alphas), lo, hi,
+                                   speed_clip=speed_clip)
 
     # ---------------------------------------------------------------- Jacobians
     def model_jacobians(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

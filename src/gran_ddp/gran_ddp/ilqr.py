@@ -495,12 +495,16 @@ def rollout(dynamics: Dynamics, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
 
 def _policy_rollouts(dynamics: Dynamics, X: np.ndarray, U: np.ndarray, k_ff: np.ndarray,
                      K_fb: np.ndarray, alphas: tuple[float, ...], lower: np.ndarray | None,
-                     upper: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """``dynamics.rollout_policy`` if it has one (and it answers), else None."""
+                     upper: np.ndarray | None, speed_clip: tuple | None = None,
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+    """``dynamics.rollout_policy`` if it has one (and it answers), else None; ``speed_clip``
+    (gran_ddp.granular_system.GranularSystem.rollout_policy) is passed on when given."""
     fn = getattr(dynamics, "rollout_policy", None)
     if fn is None:
         return None
-    out = fn(X, U, k_ff, K_fb, np.asarray(alphas, dtype=np.float64), lower, upper)
+    a = np.asarray(alphas, dtype=np.float64)
+    out = (fn(X, U, k_ff, K_fb, a, lower, upper) if speed_clip is None
+           else fn(X, U, k_ff, K_fb, a, lower, upper, speed_clip=speed_clip))
     if out is None:
         return None
     Xs, Us = out

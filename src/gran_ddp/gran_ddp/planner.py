@@ -88,6 +88,13 @@ class PlannerConfig:
     # tick whose plan misses |v_N| by 0.1 m/s costs ~100x the shape term, and the following
     # ticks trade the shape for the terminal speed (predicted terminal error 9 -> 21 mm).
     mpc_al_penalty: float | None = None
+    # MPC re-plans (gran_ddp.rti ticks) clip their rollouts with the box guard's terminal-speed
+    # interval (gran_ddp.box_guard.RolloutSpeedClip), so a plan predicts the braking that
+    # execution applies instead of a final speed it never reaches; False: plain rollouts.
+    mpc_guarded_rollouts: bool = False
+    # MPC ticks also roll out the shifted plan open loop after its first command
+    # (gran_ddp.rti.RTIOptions.open_loop_shift) and keep it when it costs least.
+    mpc_open_loop_shift: bool = False
     # Starts of a full plan besides the zero command when no U0 is given (gran_ddp.plan_starts):
     # the library's commands with the lowest model-rollout cost, each refined like the zero
     # start; the plan with the lowest cost among those within constraint_tol is kept. 0: the

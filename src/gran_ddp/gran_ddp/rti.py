@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from gran_ddp.box_guard import RolloutSpeedClip
 from gran_ddp.ilqr import (
     ControlChangeDynamics,
     Cost,
@@ -59,6 +60,11 @@ class RTIOptions:
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # step sizes rolled out together
     refresh: int = 2  # steps re-linearised exactly per tick (most drifted first)
     mu: float = 0.0  # initial regulariser of the backward pass (grows on failure)
+    # the box guard's terminal-speed interval on the rollouts (None: plain rollouts)
+    speed_clip: RolloutSpeedClip | None = None
+    # one more candidate: the shifted plan open loop after its first command (K = 0 for
+    # t >= 1), which a feedback law that amplifies a small deviation cannot spoil
+    open_loop_shift: bool = False
 
     def __post_init__(self) -> None:
         if not self.alphas or any(not 0.0 <= a <= 1.0 for a in self.alphas):
@@ -91,6 +97,8 @@ class RealTimeIteration:
         self.B: np.ndarray | None = None
         self.drift: np.ndarray | None = None
         self.start_step = 0  # control step of X[0]
+        self.last_candidate = ""  # the rollout the last tick kept ("alpha=..." or
+        # "open_loop_shift")
         self.origin_step = 0  # step of the plan the multipliers belong to
         self.last_timings: dict[str, float] = {}
 
@@ -166,7 +174,12 @@ class RealTimeIteration:
         Xs0 = Xa.copy()
         Xs0[0] = x0a
         alphas = self.options.alphas
-        out = _policy_rollouts(dyn, Xs0, U0, bw.k, bw.K, alphas, o.u_lower, o.u_upper)
+        sc = self.options.speed_clip
+        clip = None if sc is None else (sc.newest, sc.previous, sc.T, sc.reach(N))
+        out = _policy_rollouts(dyn, Xs0, U0, bw.k, bw.K, alphas, o.u_lower, o.u_upper, clip)
+        if out is None and sc is not None:
+            out = _clipped_rollouts(dyn, Xs0, U0, bw.k, bw.K, alphas, o.u_lower, o.u_upper,
+                                    sc)
         if out is not None:
             Xs, Us = out
             Js = trajectory_costs(cst, Xs, Us)
@@ -177,7 +190,16 @@ class RealTimeIteration:
             Xs = np.stack([t[0] for t in trials])
             Us = np.stack([t[1] for t in trials])
             Js = np.array([t[2] for t in trials])
+        labels = [f"alpha={a:g}" for a in alphas]
+        if self.options.open_loop_shift:
+            Xo, Uo = _shift_rollout(dyn, Xs0, U0, bw.k, o.u_lower, o.u_upper, clip, sc)
+            Jo = trajectory_costs(cst, Xo, Uo)
+            Jo[~np.all(np.isfinite(Xo), axis=(1, 2))] = np.inf
+            Xs, Us, Js = (np.concatenate([Xs, Xo]), np.concatenate([Us, Uo]),
+                          np.concatenate([Js, Jo]))
+            labels.append("open_loop_shift")
         best = int(np.argmin(Js))
+        self.last_candidate = labels[best]
         if not np.isfinite(Js[best]):
             raise RuntimeError("RTI: every rollout of the tick diverged")
         times["forward"] = time.perf_counter() - t1
@@ -201,9 +223,58 @@ class RealTimeIteration:
         res = ILQRResult(
             U=Un, X=Xs[best], k=bw.k, K=bw.K, cost=float(Js[best]),
             cost_history=np.array([float(Js[best])]), regulariser_history=np.array([mu]),
-            alpha_history=np.array([alphas[best]]), iterations=1, converged=False,
+            alpha_history=np.array([alphas[best] if best < len(alphas) else 0.0]),
+            iterations=1, converged=False,
             termination="max_iterations", timings=times, A=None, B=None,
             gains_at_nominal=False, jacobian_evaluations=0, jacobians_exact=False)
         res = _finish(res, n0, up)
         res.A, res.B = A, B
         return res
+
+
+def _clipped_rollouts(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray,
+                      K: np.ndarray, alphas: tuple[float, ...], lower: np.ndarray | None,
+                      upper: np.ndarray | None, clip: RolloutSpeedClip
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Policy rollouts (as ``rollout_policy``) with ``clip`` for dynamics without a fast
+    path, step by step: ``X`` [N+1, n] nominal (``X[0]`` the start), ``U``, ``k`` [N, m],
+    ``K`` [N, m, n] -> ``(X [S, N+1, n], U [S, N, m])`` for the S ``alphas``; the control
+    bounds are applied after the clip, as by the box guard."""
+    N = U.shape[0]
+    a = np.asarray(alphas, dtype=np.float64)[:, None]
+    reach = clip.reach(N)
+    step = getattr(dyn, "f_batch", None)
+    x = np.repeat(X[:1], len(a), 0)
+    xs, us = [x], []
+    for t in range(N):
+        u = U[t][None] + a * k[t][None] + (x - X[t][None]) @ K[t].T
+        u = clip.clip(u, x, float(reach[t]))
+        if lower is not None or upper is not None:
+            u = np.clip(u, lower, upper)
+        x = (step(x, u, t) if step is not None
+             else np.stack([dyn.f(x[i], u[i], t) for i in range(len(a))]))
+        xs.append(x)
+        us.append(u)
+    return np.stack(xs, 1), np.stack(us, 1)
+
+
+def _shift_rollout(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray,
+                   lower: np.ndarray | None, upper: np.ndarray | None, clip: tuple | None,
+                   sc: RolloutSpeedClip | None) -> tuple[np.ndarray, np.ndarray]:
+    """The open-loop shift candidate: ``U`` [N, m] (the shifted plan, its first command
+    already corrected for the measured start) rolled out open loop from ``X[0]`` (a policy
+    rollout with K = 0 and alpha = 0, so through the same path and clips as the others):
+    ``(X [1, N+1, n], U [1, N, m])``."""
+    K0 = np.zeros(U.shape + (X.shape[1],))
+    out = _policy_rollouts(dyn, X, U, k, K0, (0.0,), lower, upper, clip)
+    if out is None and sc is not None:
+        out = _clipped_rollouts(dyn, X, U, k, K0, (0.0,), lower, upper, sc)
+    if out is None:
+        x, xs = X[:1], [X[:1]]
+        u = U if lower is None and upper is None else np.clip(U, lower, upper)
+        step = getattr(dyn, "f_batch", None)
+        for t in range(U.shape[0]):
+            x = step(x, u[t][None], t) if step is not None else dyn.f(x[0], u[t], t)[None]
+            xs.append(x)
+        out = (np.stack(xs, 1), u[None])
+    return out

@@ -41,10 +41,13 @@ MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
     "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "plan_starts",
-    "mpc_plan_starts", "mpc_al_penalty", "rti_pipeline", "rti_iterations")
+    "mpc_plan_starts", "mpc_al_penalty", "mpc_guarded_rollouts", "mpc_open_loop_shift",
+    "rti_pipeline", "rti_iterations")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
 PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
-                 "plan_starts", "mpc_plan_starts", "mpc_al_penalty")
+                 "plan_starts", "mpc_plan_starts", "mpc_al_penalty", "mpc_guarded_rollouts",
+                 "mpc_open_loop_shift")
+PLANNER_FLAGS = ("mpc_guarded_rollouts", "mpc_open_loop_shift")  # swept as 0 / 1
 # ClosedLoopController options (values checked and converted by _controller_value)
 CONTROLLER_NAMES = ("rti_pipeline", "rti_iterations")
 
@@ -108,6 +111,12 @@ def setting_config(setting: dict[str, float]) -> Any:
             if planner[name] != int(planner[name]):
                 raise ValueError(f"{name} = {planner[name]} must be an integer")
             planner[name] = int(planner[name])
+    for name in PLANNER_FLAGS:
+        if name in planner:
+            if planner[name] not in (0.0, 1.0):
+                raise ValueError(f"{name} is a flag, its values must be 0 or 1, got "
+                                 f"{planner[name]}")
+            planner[name] = bool(planner[name])
     cfg = replace(cfg, **planner)
     return with_overrides(cfg, **{k: v for k, v in setting.items()
                                   if k not in PLANNER_NAMES + CONTROLLER_NAMES})

@@ -142,3 +142,28 @@ def test_bad_limits_are_refused():
     with pytest.raises(ValueError, match="remaining"):
         GUARD.apply(0.0, 0.5, 0.0, 0)
     assert math.isfinite(GUARD.apply(0.0, 0.5, 0.0, 1).a)
+
+
+def test_rollout_speed_clip_is_the_guards_terminal_projection():
+    """RolloutSpeedClip (the MPC rollouts' batched clip) gives, for every command, speed and
+    number of commands left, the command of BoxGuard.apply without a workspace, including
+    boxes too fast to stop (brake at u_max) and the last command."""
+    guard = BoxGuard(T=T, u_max=8.0, terminal_speed=0.02)
+    clip = guard.speed_clip(newest=3, previous=1)
+    N = 6
+    reach = clip.reach(N)
+    rng = np.random.default_rng(4)
+    a = rng.uniform(-12.0, 12.0, 400)
+    v = rng.uniform(-1.2, 1.2, 400)
+    x = np.zeros((400, 5))
+    x[:, 3] = v * T  # p_newest - p_previous = v T
+    for t in range(N):
+        got = clip.clip(a[:, None], x, float(reach[t]))[:, 0]
+        want = [guard.apply(float(ai), 0.0, float(vi), N - t).a for ai, vi in zip(a, v)]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    assert clip.reach(1)[0] == pytest.approx(0.02 - clip.margin_v)
+    assert BoxGuard(T=T, u_max=8.0).speed_clip(3, 1) is None
+    with pytest.raises(ValueError, match="two different state indices"):
+        guard.speed_clip(2, 2)
+    with pytest.raises(ValueError, match="N = 0 must be >= 1"):
+        clip.reach(0)

@@ -256,3 +256,105 @@ def test_mpc_al_penalty_sets_the_re_plans_penalty(setup):
     for bad in (0.0, -1.0, float("inf")):
         with pytest.raises(ValueError, match="mpc_al_penalty"):
             PlannerConfig(mpc_al_penalty=bad)
+
+
+def _speed_clip(cfg, system):
+    from gran_ddp.controller import make_box_guard
+    L = system.layout
+    return make_box_guard(cfg, system.dt).speed_clip(L.box_x_index(-1), L.box_x_index(-2))
+
+
+def _box_speeds(system, X: np.ndarray) -> np.ndarray:
+    L = system.layout
+    return (X[..., L.box_x_index(-1)] - X[..., L.box_x_index(-2)]) / system.dt
+
+
+@pytest.mark.parametrize("backend", ["torch", "numpy"])
+@pytest.mark.parametrize("dv", [0.12, -0.12])
+def test_speed_clipped_fast_rollouts_equal_the_step_by_step_reference(setup, backend, dv):
+    """The fast paths' speed clip (gran_model.gnn_fast / gnn_numpy) is the box guard's
+    terminal-speed interval applied step by step (rti._clipped_rollouts on f_batch), and it
+    acts: the same rollouts without it end faster than the bound."""
+    from gran_ddp.granular_system import GranularSystem
+    from gran_ddp.rti import _clipped_rollouts
+    model, _, cfg, res, _ = setup
+    system = GranularSystem(model, rollout_backend=backend)
+    clip = _speed_clip(cfg, system)
+    N = res.horizon
+    X0 = res.X.copy()
+    X0[0, system.layout.box_x_index(-1)] += dv * system.dt  # the box off by dv [m/s]
+    rng = np.random.default_rng(1)
+    k = 0.3 * rng.standard_normal((N, 1))
+    K = 2.0 * rng.standard_normal((N, 1, system.state_dim)) / system.state_dim
+    alphas = (1.0, 0.5, 0.0)
+    args = (X0, res.U, k, K, np.array(alphas), -cfg.u_max, cfg.u_max)
+    Xf, Uf = system.rollout_policy(*args, speed_clip=(clip.newest, clip.previous, clip.T,
+                                                      clip.reach(N)))
+    Xr, Ur = _clipped_rollouts(system, X0, res.U, k, K, alphas, -cfg.u_max, cfg.u_max, clip)
+    np.testing.assert_allclose(Uf, Ur, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(Xf, Xr, rtol=0, atol=1e-9)
+    v_end = _box_speeds(system, Xf[:, -1])
+    assert np.all(np.abs(v_end) <= cfg.terminal_speed - clip.margin_v + 1e-12), v_end
+    Xp, _ = system.rollout_policy(*args)
+    assert np.abs(_box_speeds(system, Xp[:, -1])).max() > cfg.terminal_speed  # it acted
+    with pytest.raises(ValueError, match="speed_clip reach must be"):
+        system.rollout_policy(*args, speed_clip=(clip.newest, clip.previous, clip.T,
+                                                 clip.reach(N - 1)))
+    with pytest.raises(ValueError, match="speed_clip indices"):
+        system.rollout_policy(*args, speed_clip=(clip.newest, clip.newest, clip.T,
+                                                 clip.reach(N)))
+
+
+def test_guarded_rollouts_make_every_tick_plan_end_at_rest(setup):
+    """mpc_guarded_rollouts: a tick from a box 0.1 m/s too fast with a few steps left plans
+    the guard's braking, so its plan (the model's prediction) ends within the terminal
+    speed; the plain tick's plan, from the same state, does not."""
+    from dataclasses import replace
+    model, target, cfg, res, system = setup
+    out = {}
+    for guarded in (False, True):
+        ctrl = ClosedLoopController(model, replace(cfg, mpc_guarded_rollouts=guarded),
+                                    mode="mpc")
+        ctrl.install(res, start_step=5, target=target)
+        assert (ctrl.rti.options.speed_clip is not None) == guarded
+        s = 5 + res.horizon - 4  # four commands left
+        x = res.X[res.horizon - 4].copy()
+        x[system.layout.box_x_index(-1)] += 0.1 * system.dt
+        ctrl.rti.reset(res, start_step=5)
+        out[guarded] = ctrl.rti.tick(s, x, res.U[res.horizon - 5])
+    v_plain = _box_speeds(system, out[False].X[-1])
+    v_guarded = _box_speeds(system, out[True].X[-1])
+    assert abs(v_guarded) <= cfg.terminal_speed - 2e-3 + 1e-12, v_guarded
+    assert abs(v_plain) > cfg.terminal_speed, v_plain
+
+
+def test_open_loop_shift_candidate_is_kept_when_it_costs_least(setup):
+    """RTIOptions.open_loop_shift adds the shifted plan rolled out open loop after its first
+    command (the first corrected by K_0 for the measured start). With the true Jacobians the
+    feedback rollouts win and the tick is the plain one; with Jacobians whose control sign is
+    wrong (the feedback then amplifies the deviation, as a stale linearisation can) the
+    open-loop shift wins, costs less than every feedback rollout, and its plan is that
+    rollout exactly."""
+    from gran_ddp.ilqr import trajectory_costs
+    model, target, cfg, res, system = setup
+    x = res.X[3] + 4e-3 * np.sin(np.arange(system.state_dim))
+    out = {}
+    for shift in (False, True):
+        for wrong in (False, True):
+            rti = RealTimeIteration(system, mpc_cost_factory(model, target, cfg, res),
+                                    ILQROptions(u_lower=-cfg.u_max, u_upper=cfg.u_max),
+                                    RTIOptions(open_loop_shift=shift))
+            rti.reset(res, start_step=5)
+            if wrong:
+                rti.B = -rti.B
+            out[shift, wrong] = (rti.tick(8, x, res.U[2]), rti.last_candidate)
+    assert out[True, False][1].startswith("alpha=")
+    np.testing.assert_array_equal(out[True, False][0].U, out[False, False][0].U)
+    ols, label = out[True, True]
+    assert label == "open_loop_shift" and out[False, True][1].startswith("alpha=")
+    assert ols.cost < out[False, True][0].cost
+    np.testing.assert_allclose(system.rollout(x, ols.U), ols.X, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(ols.U[1:], res.U[4:])  # the shifted nominal's commands
+    cost, _ = mpc_cost_factory(model, target, cfg, res)(x, len(ols.U), 3)
+    assert trajectory_costs(cost, ols.X[None], ols.U[None])[0] == pytest.approx(ols.cost,
+                                                                                rel=1e-9)

@@ -196,6 +196,18 @@ def test_control_weight_schedule_over_the_remaining_horizon():
     assert setting_config({"control_final": 0.01}).control_final == 0.01
 
 
+def test_setting_config_takes_the_guarded_rollouts_flag():
+    from gran_ddp.planner import PlannerConfig
+    from gran_ddp.tuning import setting_config
+
+    assert setting_config({"mpc_guarded_rollouts": 1.0}).mpc_guarded_rollouts is True
+    assert (setting_config({"mpc_guarded_rollouts": 0.0}).mpc_guarded_rollouts
+            is False is PlannerConfig().mpc_guarded_rollouts)
+    with pytest.raises(ValueError, match="mpc_guarded_rollouts is a flag, its values must be "
+                       "0 or 1, got 0.5"):
+        setting_config({"mpc_guarded_rollouts": 0.5})
+
+
 class _Recording:
     """Engine stand-in: runs the tasks in this process and records them; with `stop_after`
     it raises KeyboardInterrupt after that many results (an interrupted sweep)."""

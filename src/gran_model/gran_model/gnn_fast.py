@@ -46,7 +46,7 @@ from torch import nn
 from torch.func import vjp, vmap
 
 from gran_model.gnn import GNS
-from gran_model.stacked_state import BOX_JACOBIAN
+from gran_model.stacked_state import BOX_JACOBIAN, check_speed_clip
 
 __all__ = ["FastGNS"]
 
@@ -253,8 +253,10 @@ class _Kernel(nn.Module):
     @torch.jit.export
     def rollout_policy(self, X_bar: torch.Tensor, U_bar: torch.Tensor, k: torch.Tensor,
                        K: torch.Tensor, alphas: torch.Tensor, lower: float, upper: float,
-                       extra: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Line-search rollouts of S step sizes at once (see FastGNS.rollout_policy).
+                       extra: int, clip_on: bool, i_new: int, i_prev: int, T_box: float,
+                       reach: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Line-search rollouts of S step sizes at once (see FastGNS.rollout_policy; with
+        ``clip_on`` its speed clip ``(i_new, i_prev, T_box, reach [T])``).
 
         Policy and states in the dtype of the inputs (float64 from the solver); only the
         network step runs in the model's dtype."""
@@ -268,6 +270,10 @@ class _Kernel(nn.Module):
         a = alphas[:, None]
         for t in range(T):
             u = U_bar[t] + a * k[t] + torch.matmul(x - X_bar[t], K[t].T)  # [S, 1]
+            if clip_on:
+                v = (x[:, i_new: i_new + 1] - x[:, i_prev: i_prev + 1]) / T_box
+                u = torch.minimum(torch.maximum(u, (-reach[t] - v) / T_box),
+                                  (reach[t] - v) / T_box)
             u = torch.clamp(u, lower, upper)
             xn = self.step(x[:, :n].to(dtype), u[:, 0].to(dtype)).to(x.dtype)
             if extra > 0:
@@ -457,7 +463,8 @@ class FastGNS:
             return (self.scripted or self.kernel).rollout(X0, U.contiguous())
 
     def rollout_policy(self, X_bar: np.ndarray, U_bar: np.ndarray, k: np.ndarray,
-                       K: np.ndarray, alphas: np.ndarray, lower: float, upper: float
+                       K: np.ndarray, alphas: np.ndarray, lower: float, upper: float,
+                       speed_clip: tuple[int, int, float, np.ndarray] | None = None,
                        ) -> tuple[np.ndarray, np.ndarray]:
         """iLQR line-search rollouts for S step sizes at once, float64 numpy in and out
         (policy and states in float64, the network step in the model's dtype).
@@ -470,6 +477,9 @@ class FastGNS:
             X_bar: [T+1, n or n+1] nominal states; X_bar[0] is the initial state.
             U_bar: [T, 1]; k: [T, 1]; K: [T, 1, n or n+1]; alphas: [S].
             lower, upper: control bounds (m/s^2; use +-inf for none).
+            speed_clip: ``(i_new, i_prev, T_box, reach [T])`` of
+                :func:`gran_model.stacked_state.check_speed_clip`: before the bounds, u_t is
+                clipped to the box guard's terminal-speed interval; None: no such clip.
 
         Returns:
             (X [S, T+1, n(+1)], U [S, T, 1]) float64.
@@ -481,10 +491,13 @@ class FastGNS:
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(np.asarray(a, dtype=np.float64), device=self.device)
 
+        clip = check_speed_clip(speed_clip, self.n, U_bar.shape[0])
+        on = clip is not None
+        i_new, i_prev, T_box, reach = clip if on else (0, 1, 1.0, np.zeros(0))
         with torch.no_grad():
             Xs, Us = (self.scripted or self.kernel).rollout_policy(
                 t(X_bar), t(U_bar), t(k), t(K), t(alphas), float(lower), float(upper),
-                int(extra))
+                int(extra), on, i_new, i_prev, T_box, t(reach))
         return Xs.cpu().numpy(), Us.cpu().numpy()
 
     def jacobians(self, X: torch.Tensor, u: torch.Tensor, method: str = "auto"

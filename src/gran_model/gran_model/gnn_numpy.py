@@ -60,6 +60,7 @@ from scipy.special import expit
 
 from gran_model.gnn import GNS
 from gran_model.gnn_fast import _Kernel, _Rest
+from gran_model.stacked_state import check_speed_clip
 
 __all__ = ["NumpyGNS"]
 
@@ -345,12 +346,15 @@ class NumpyGNS:
         return TR
 
     def _run(self, TR: np.ndarray, T: int,
-             policy: tuple[np.ndarray, np.ndarray, float, float] | None) -> None:
+             policy: tuple[np.ndarray, np.ndarray, float, float] | None,
+             speed_clip: tuple[int, int, float, np.ndarray] | None = None) -> None:
         """Steps 0..T-1 on the trajectory buffer TR [T+1, B, width], in place.
 
         Row t holds [u_{t-1}, X_t, u_t, 1, a_t]; step t reads X_t, u_t and writes
         [u_t, X_{t+1}] into row t+1. With ``policy`` = (Kp [T, n+1, 1], c [T, B, 1], lower,
-        upper), first u_t = clip([u_{t-1}, X_t] @ Kp_t + c_t, lower, upper)."""
+        upper), first u_t = clip([u_{t-1}, X_t] @ Kp_t + c_t, lower, upper); with
+        ``speed_clip`` (see :meth:`rollout_policy`) u_t is clipped to its interval before
+        the bounds."""
         B = TR.shape[1]
         ws = self._workspace(B)
         n = self.n
@@ -363,11 +367,18 @@ class NumpyGNS:
         if policy is not None:
             Kp, cpol, lower, upper = policy
             lo_on, hi_on = bool(np.isfinite(lower)), bool(np.isfinite(upper))
+        if speed_clip is not None:
+            i_new, i_prev, T_box, reach = speed_clip
+            i_new, i_prev = i_new + 1, i_prev + 1  # DST row t is [u_{t-1}, X_t]
         for t in range(T):
             if policy is not None:
                 u = UCOL[t]
                 matmul(DST[t], Kp[t], out=u)
                 np.add(u, cpol[t], out=u)
+                if speed_clip is not None:
+                    v = (DST[t, :, i_new: i_new + 1] - DST[t, :, i_prev: i_prev + 1]) / T_box
+                    np.maximum(u, (-reach[t] - v) / T_box, out=u)
+                    np.minimum(u, (reach[t] - v) / T_box, out=u)
                 if lo_on:
                     np.maximum(u, lower, out=u)
                 if hi_on:
@@ -419,7 +430,8 @@ class NumpyGNS:
         return np.ascontiguousarray(TR[:, :, 1: n + 1].transpose(1, 0, 2))
 
     def rollout_policy(self, X_bar: np.ndarray, U_bar: np.ndarray, k: np.ndarray,
-                       K: np.ndarray, alphas: np.ndarray, lower: float, upper: float
+                       K: np.ndarray, alphas: np.ndarray, lower: float, upper: float,
+                       speed_clip: tuple[int, int, float, np.ndarray] | None = None,
                        ) -> tuple[np.ndarray, np.ndarray]:
         """iLQR line-search rollouts for S step sizes at once (as FastGNS.rollout_policy).
 
@@ -431,6 +443,10 @@ class NumpyGNS:
             X_bar: [T+1, n or n+1] nominal states; X_bar[0] is the initial state.
             U_bar: [T, 1]; k: [T, 1]; K: [T, 1, n or n+1]; alphas: [S].
             lower, upper: control bounds (m/s^2; use +-inf for none).
+            speed_clip: ``(i_new, i_prev, T_box, reach [T])``: before the bounds, u_t is
+                clipped to ``[(-reach_t - v_t) / T_box, (reach_t - v_t) / T_box]`` with
+                ``v_t = (x_t[i_new] - x_t[i_prev]) / T_box`` (m/s; gran_ddp.box_guard's
+                terminal-speed interval, indices < n); None: no such clip.
 
         Returns:
             (X [S, T+1, n(+1)], U [S, T, 1]) float64.
@@ -458,7 +474,8 @@ class NumpyGNS:
         TR = self._trajectory(S, T)
         TR[0, :, 0] = X_bar[0, n] if extra else 0.0
         TR[0, :, 1: n + 1] = X_bar[0, :n]
-        self._run(TR, T, (Kp, cpol[:, :, None], float(lower), float(upper)))
+        self._run(TR, T, (Kp, cpol[:, :, None], float(lower), float(upper)),
+                  check_speed_clip(speed_clip, n, T))
         Xs = np.empty((S, T + 1, n + extra))
         Xs[:, :, :n] = TR[:, :, 1: n + 1].transpose(1, 0, 2)
         if extra:

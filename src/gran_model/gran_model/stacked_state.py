@@ -42,6 +42,7 @@ __all__ = [
     "box_coordinate",
     "box_position",
     "box_velocity",
+    "check_speed_clip",
     "next_box_coordinate",
 ]
 
@@ -191,3 +192,27 @@ class StackedLayout:
     def box_position(self, X: Any) -> Any:
         """Box position [..., 2] (world, m) of the newest frame (exact, :func:`box_position`)."""
         return box_position(X[..., self.box_slice(-1)], X[..., self.box_slice(-2)])
+
+
+def check_speed_clip(speed_clip: tuple | None, n: int, T: int
+                        ) -> tuple[int, int, float, np.ndarray] | None:
+    """The ``speed_clip`` argument of the fast paths' ``rollout_policy`` (gran_model.gnn_fast,
+    gran_model.gnn_numpy), checked: ``(i_new, i_prev, T, reach [T])`` clips command t of a
+    T-step rollout to ``[(-reach_t - v_t) / T, (reach_t - v_t) / T]`` with the box speed
+    ``v_t = (x_t[i_new] - x_t[i_prev]) / T`` (:func:`box_velocity`; gran_ddp.box_guard makes
+    it). Returns it normalised (ints, float, float64 [T]) or None; ValueError names a bad
+    value (indices outside [0, n) or equal, T <= 0, reach not [T] speeds >= 0)."""
+    if speed_clip is None:
+        return None
+    i_new, i_prev, T_box, reach = speed_clip
+    i_new, i_prev, T_box = int(i_new), int(i_prev), float(T_box)
+    if not (0 <= i_new < n and 0 <= i_prev < n and i_new != i_prev):
+        raise ValueError(f"speed_clip indices must be two different state indices in [0, {n}),"
+                         f" got {i_new}, {i_prev}")
+    if not T_box > 0:
+        raise ValueError(f"speed_clip frame time must be > 0 s, got {T_box}")
+    reach = np.asarray(reach, dtype=np.float64).reshape(-1)
+    if reach.shape != (T,) or not np.all(reach >= 0):
+        raise ValueError(f"speed_clip reach must be [{T}] speeds >= 0 m/s, got shape "
+                         f"{reach.shape}")
+    return i_new, i_prev, T_box, reach
