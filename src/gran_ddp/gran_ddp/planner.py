@@ -95,6 +95,11 @@ class PlannerConfig:
     # MPC ticks also roll out the shifted plan open loop after its first command
     # (gran_ddp.rti.RTIOptions.open_loop_shift) and keep it when it costs least.
     mpc_open_loop_shift: bool = False
+    # Penalty of the augmented cost the plan's feedback gains K are recomputed from, about the
+    # converged nominal and with its multipliers (one backward pass); None: the gains of the
+    # solve's last inner iteration (its final penalty, 1e6 by default: box-coordinate gains
+    # of up to 3.6e3 s^-2, bench/mpc_trace.py). Acts on the executed feedback K (x - x_bar).
+    feedback_penalty: float | None = None
     # Starts of a full plan besides the zero command when no U0 is given (gran_ddp.plan_starts):
     # the library's commands with the lowest model-rollout cost, each refined like the zero
     # start; the plan with the lowest cost among those within constraint_tol is kept. 0: the
@@ -127,6 +132,10 @@ class PlannerConfig:
                                               > 2 * self.constraint_tol):
             raise ValueError(f"workspace [{w.workspace_min_x}, {w.workspace_max_x}] m must be "
                              f"wider than 2 constraint_tol = {2 * self.constraint_tol} m")
+        if self.feedback_penalty is not None and not (np.isfinite(self.feedback_penalty)
+                                                      and self.feedback_penalty > 0):
+            raise ValueError(f"feedback_penalty = {self.feedback_penalty} must be finite and "
+                             f"> 0, or None")
         if self.mpc_al_penalty is not None and not (np.isfinite(self.mpc_al_penalty)
                                                     and self.mpc_al_penalty > 0):
             raise ValueError(f"mpc_al_penalty = {self.mpc_al_penalty} must be finite and > 0, "
@@ -257,7 +266,29 @@ def plan(model: object, target: Target, cfg: PlannerConfig, x0: np.ndarray | Non
     results = [replace(al_ilqr.solve(system, cost, constraints, x0, U, al_opts,
                                      multipliers0=multipliers0, penalty0=penalty0), start=name)
                for name, U in starts]
-    return _best(results, tol=cfg.constraint_tol), system, X_goal
+    best = _best(results, tol=cfg.constraint_tol)
+    if cfg.feedback_penalty is not None:
+        best = regained(system, cost, constraints, x0, best, opts, cfg.feedback_penalty)
+    return best, system, X_goal
+
+
+def regained(system: GranularSystem, cost: object, constraints: object, x0: np.ndarray,
+             result: al_ilqr.ALResult, opts: ILQROptions, penalty: float) -> al_ilqr.ALResult:
+    """``result`` with its feedback gains ``K`` (and ``k``, ``K_uprev``) recomputed by one
+    backward pass about its nominal (X, U unchanged) of the augmented cost with ``result``'s
+    multipliers and the penalty ``penalty`` (PlannerConfig.feedback_penalty); its Jacobians
+    are reused when they are about the nominal."""
+    aug = al_ilqr.AugmentedCost(cost, constraints, result.multipliers_stage,
+                                result.multipliers_terminal, penalty)
+    jac = ((result.A, result.B) if result.gains_at_nominal and result.A is not None
+           and result.A.shape[0] == result.horizon else None)
+    g = solve(system, aug, x0, result.U, replace(opts, max_iterations=0, callback=None),
+              jacobians0=jac)
+    if not np.array_equal(g.U, result.U):
+        raise RuntimeError("regained: the gains' pass moved the nominal")
+    return replace(result, k=g.k, K=g.K, K_uprev=g.K_uprev, gains_at_nominal=True,
+                   A=g.A if g.A is not None else result.A,
+                   B=g.B if g.B is not None else result.B)
 
 
 def _best(results: list[ILQRResult], tol: float) -> ILQRResult:
@@ -311,10 +342,11 @@ def mpc_cost_factory(model: object, target: Target, cfg: PlannerConfig,
 def config_for_mode(cfg: PlannerConfig, mode: str) -> PlannerConfig:
     """The configuration the plans of execution ``mode`` use: in "mpc" the control weight
     is ``cfg.mpc_control_weight`` and the first plan's starts ``cfg.mpc_plan_starts`` (each
-    unless None), and the feedback term is not bounded (``max_feedback`` None); open_loop
-    and feedback use ``cfg``."""
+    unless None), the feedback term is not bounded (``max_feedback`` None) and the first
+    plan keeps its own gains (``feedback_penalty`` None: the re-plans' gains are the RTI
+    ticks', with ``mpc_al_penalty``); open_loop and feedback use ``cfg``."""
     if str(mode) == "mpc":
-        cfg = replace(cfg, max_feedback=None)
+        cfg = replace(cfg, max_feedback=None, feedback_penalty=None)
         if cfg.mpc_plan_starts is not None:
             cfg = replace(cfg, plan_starts=cfg.mpc_plan_starts)
         if cfg.mpc_control_weight is not None:

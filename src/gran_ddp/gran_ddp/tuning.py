@@ -42,11 +42,11 @@ MODES = ("open_loop", "feedback", "mpc")
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
     "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "plan_starts",
     "mpc_plan_starts", "mpc_al_penalty", "mpc_guarded_rollouts", "mpc_open_loop_shift",
-    "rti_pipeline", "rti_iterations")
+    "feedback_penalty", "rti_pipeline", "rti_iterations")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
 PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
                  "plan_starts", "mpc_plan_starts", "mpc_al_penalty", "mpc_guarded_rollouts",
-                 "mpc_open_loop_shift")
+                 "mpc_open_loop_shift", "feedback_penalty")
 PLANNER_FLAGS = ("mpc_guarded_rollouts", "mpc_open_loop_shift")  # swept as 0 / 1
 # ClosedLoopController options (values checked and converted by _controller_value)
 CONTROLLER_NAMES = ("rti_pipeline", "rti_iterations")

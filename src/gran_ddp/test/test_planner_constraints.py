@@ -85,3 +85,41 @@ def test_mpc_replan_keeps_the_constraints_with_warm_multipliers(model, plans, ta
     b, v = _box(re, system)
     assert abs(v[-1]) <= 0.02 + 1e-9 and b.max() <= 0.6 + 1e-9
     assert np.max(np.abs(re.U)) <= 1.0
+
+
+def test_feedback_penalty_recomputes_the_gains_about_the_same_nominal(model, target, plans):
+    """PlannerConfig.feedback_penalty: the plan is the default's (same nominal, multipliers
+    and penalty) but its gains come from one backward pass about it with the given penalty.
+    At the solve's own final penalty that pass gives the solve's gains back; a lower one
+    gives smaller gains on the box coordinates at the end, where the active terminal-speed
+    constraint sets them (its curvature scales with the penalty)."""
+    from dataclasses import replace
+
+    from gran_ddp.planner import regained
+    _, (hard, system, _) = plans
+    L = system.layout
+    box = [L.box_x_index(-1), L.box_x_index(-2)]
+    low, _, _ = plan(model, target, replace(_cfg(), feedback_penalty=1.0))
+    np.testing.assert_array_equal(low.U, hard.U)
+    np.testing.assert_array_equal(low.X, hard.X)
+    assert low.penalty == hard.penalty and low.gains_at_nominal
+    last = slice(-5, None)
+    assert (np.abs(low.K[last][..., box]).max()
+            < 0.5 * np.abs(hard.K[last][..., box]).max()), (low.K[last][..., box],
+                                                             hard.K[last][..., box])
+    assert hard.gains_at_nominal  # the solve's last gains are about its nominal: reproduced
+    from gran_ddp.costs import build_cost
+    from gran_ddp.ilqr import ILQROptions
+    from gran_ddp.planner import goal_state, task_constraints
+    cfg = _cfg()
+    cost, w = build_cost(L, cfg.weights, goal_state(model, target, hard.X[0]), system.dt,
+                         x0=hard.X[0])
+    same = regained(system, cost, task_constraints(system, cfg), hard.X[0], hard,
+                    ILQROptions(u_lower=-cfg.u_max, u_upper=cfg.u_max,
+                                control_change_weight=w), hard.penalty)
+    np.testing.assert_allclose(same.K, hard.K, rtol=1e-6, atol=1e-8)
+    with pytest.raises(ValueError, match="feedback_penalty = 0.0 must be finite and > 0"):
+        PlannerConfig(feedback_penalty=0.0)
+    from gran_ddp.planner import config_for_mode  # MPC's gains are its ticks': not changed
+    assert config_for_mode(replace(cfg, feedback_penalty=1.0), "mpc").feedback_penalty is None
+    assert config_for_mode(replace(cfg, feedback_penalty=1.0), "feedback").feedback_penalty == 1
