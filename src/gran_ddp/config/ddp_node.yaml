@@ -23,5 +23,5 @@ ddp_node:
     box_guard: true        # keep |v_N| and the workspace satisfiable (exact box kinematics)
     rti_pipeline: true     # MPC: prepare each tick after the previous command, beside the plant
     mpc_guarded_rollouts: false  # MPC: ticks' rollouts clipped by the guard's terminal speed
-    mpc_open_loop_shift: false   # MPC: ticks also try the shifted plan open loop
+    mpc_open_loop_shift: true    # MPC: ticks also try the shifted plan open loop
     target: ""             # plan at start-up toward this target ('' : wait for a goal)

@@ -86,10 +86,9 @@ SPECS = [
     ParamSpec("mpc_guarded_rollouts", False, "MPC: clip the ticks' rollouts with the box "
               "guard's terminal-speed interval (PlannerConfig.mpc_guarded_rollouts; measured on "
               "the tuning targets, not the default)"),
-    ParamSpec("mpc_open_loop_shift", False, "MPC: a tick also rolls out the shifted plan open "
+    ParamSpec("mpc_open_loop_shift", True, "MPC: a tick also rolls out the shifted plan open "
               "loop after its first command and keeps it when it costs least "
-              "(PlannerConfig.mpc_open_loop_shift; measured on the tuning targets, not the "
-              "default)"),
+              "(PlannerConfig.mpc_open_loop_shift; chosen on the tuning targets)"),
     ParamSpec("target", "", "plan toward this target at start-up ('' : wait for a goal)"),
 ]
 

@@ -93,8 +93,10 @@ class PlannerConfig:
     # execution applies instead of a final speed it never reaches; False: plain rollouts.
     mpc_guarded_rollouts: bool = False
     # MPC ticks also roll out the shifted plan open loop after its first command
-    # (gran_ddp.rti.RTIOptions.open_loop_shift) and keep it when it costs least.
-    mpc_open_loop_shift: bool = False
+    # (gran_ddp.rti.RTIOptions.open_loop_shift) and keep it when it costs least. On the 13
+    # tuning targets (results/tuning/mpc_open_loop_shift, overstop_*): MPC median / worst
+    # A-D 3.88 / 12.66 mm against 4.13 / 15.23 without it, better on 8 of 13.
+    mpc_open_loop_shift: bool = True
     # Penalty of the augmented cost the plan's feedback gains K are recomputed from, about the
     # converged nominal and with its multipliers (one backward pass); None: the gains of the
     # solve's last inner iteration (its final penalty, 1e6 by default: box-coordinate gains

@@ -21,8 +21,8 @@ workspace (the planner's [0.2, 0.8] m from a start at 0.5 m), exceeds |a| <= a_m
 too briefly, naming the violation.
 
 ``EVAL_SUITE`` (14 targets, every family and both directions, widths 0.30-0.45 m) and
-``TUNING_SET`` (11 targets, other parameters, widths and seeds; the first 5 until 23 Dec
-2026) are disjoint: weights and
+``TUNING_SET`` (13 targets, other parameters, widths and seeds; the first 5 until 23 Dec
+2026, the two whose stop exceeds u_max since 24 Dec) are disjoint: weights and
 defaults are tuned on the tuning set only. The presets example1/example2
 (:func:`gran_ddp.targets.preset_motion`) are written beside the suite.
 
@@ -77,6 +77,8 @@ class MotionSpec:
     seed: int = 0  # simulator seed (block jitter)
     split: str = "eval"
     description: str = ""
+    a_max: float = A_MAX  # [m/s^2] largest |a| the motion may use (above u_max: a stop the
+    # planner cannot copy, as example1's)
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -85,6 +87,9 @@ class MotionSpec:
         if self.direction not in (1, -1):
             raise TargetError(f"motion {self.name!r}: direction must be +1 or -1, got "
                               f"{self.direction}")
+        if not (math.isfinite(self.a_max) and self.a_max > 0):
+            raise TargetError(f"motion {self.name!r}: a_max must be finite and > 0 m/s^2, got "
+                              f"{self.a_max}")
         if self.split not in SPLITS:
             raise TargetError(f"motion {self.name!r}: split {self.split!r} is not one of "
                               f"{SPLITS}")
@@ -140,9 +145,11 @@ def _box(accels: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def check_motion(spec: MotionSpec, accels: np.ndarray, dt: float, min_rest: int = 20,
-                 a_max: float = A_MAX) -> dict:
-    """Check that a motion ends at rest inside the workspace; returns its summary (final
-    speed [m/s], box range [m], peak |a| [m/s^2], rest frames) or raises TargetError."""
+                 a_max: float | None = None) -> dict:
+    """Check that a motion ends at rest inside the workspace and within |a| <= ``a_max``
+    (default the spec's own); returns its summary (final speed [m/s], box range [m], peak
+    |a| [m/s^2], rest frames) or raises TargetError."""
+    a_max = spec.a_max if a_max is None else a_max
     a = np.asarray(accels, dtype=np.float64)
     b, v = _box(a, dt)
     moving = np.flatnonzero(a != 0.0)
@@ -223,6 +230,13 @@ TUNING_SET: tuple[MotionSpec, ...] = (
                0.40, 210, "tuning", "two 2.75 Hz swings of 0.025 m toward +x"),
     _push("tune_push_neg_hard", -1, 1.7, 22, 5, 0.30, 211, "tuning",
           "push to -x at 1.7 m/s^2, hard stop (steep slope)"),
+    # added 24 Dec 2026: a slow push whose stop is harder than u_max = 8 m/s^2 (example1's
+    # kind, where MPC lost most on the evaluation suite: bench/mpc_trace.py); none of the
+    # eleven above has one
+    MotionSpec("tune_overstop_pos", "push", 1, {"a1": 1.3, "n1": 28, "n2": 4}, 0.35, 212,
+               "tuning", "slow push to +x, stop at -9.1 m/s^2 (above u_max)", a_max=9.5),
+    MotionSpec("tune_overstop_neg", "push", -1, {"a1": 1.1, "n1": 34, "n2": 4}, 0.45, 213,
+               "tuning", "slow push to -x, stop at +9.35 m/s^2 (above u_max)", a_max=9.5),
 )
 
 PRESET_SPECS: tuple[MotionSpec, ...] = (

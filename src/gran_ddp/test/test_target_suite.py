@@ -70,6 +70,15 @@ def test_bad_motions_are_refused_naming_the_problem():
     hard = MotionSpec("hard", "push", 1, {"a1": 1.0, "n1": 30, "n2": 2})
     with pytest.raises(TargetError, match=r"\|a\| reaches 15"):
         check_motion(hard, hard.accels(STEPS, DT), DT)
+    # a stop above u_max only where the spec allows it (as the tuning set's overstops)
+    allowed = MotionSpec("hard", "push", 1, {"a1": 1.0, "n1": 30, "n2": 2}, a_max=15.5)
+    assert check_motion(allowed, allowed.accels(STEPS, DT), DT)["peak_accel"] == pytest.approx(
+        15.0)
+    over = [s for s in TUNING_SET if s.a_max > 8.0]
+    assert over and all(8.0 < check_motion(s, s.accels(STEPS, DT), DT)["peak_accel"]
+                        <= s.a_max for s in over)
+    with pytest.raises(TargetError, match="a_max must be finite and > 0 m/s\\^2, got 0"):
+        MotionSpec("x", "push", 1, a_max=0.0)
     late = MotionSpec("late", "oscillation", 1, {"f": 1.0, "d": 0.05, "periods": 1})
     with pytest.raises(TargetError, match="rests 0 frames"):
         check_motion(late, late.accels(60, DT), DT)
