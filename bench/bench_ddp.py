@@ -42,6 +42,7 @@ import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -222,7 +223,7 @@ def _closed_loop(model, args) -> dict:
         first.add_state(j, *observe(fr))
     res, _, _ = plan(model, target, cfg, x0=first.stacked(C))
 
-    def episode(**options) -> dict:
+    def episode(cfg=cfg, **options) -> dict:  # noqa: ANN001
         ctrl = ClosedLoopController(model, cfg, mode="mpc", **options)
         sim.reset(0)
         for j in range(C + 1):
@@ -249,6 +250,9 @@ def _closed_loop(model, args) -> dict:
     base = episode(rti_pipeline=False)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rti_prepare") as pool:
         new = episode(rti_pipeline=True, prepare_pool=pool)
+        # the same pipelined loop without the ticks' open-loop shift candidate (its cost)
+        plain = episode(replace(cfg, mpc_open_loop_shift=False), rti_pipeline=True,
+                        prepare_pool=pool)
     sim.reset(0)
     for _ in range(C + 1):
         sim.step(0.0)
@@ -269,7 +273,10 @@ def _closed_loop(model, args) -> dict:
             "closed_loop_command_ms_baseline": base["command_ms"],
             "closed_loop_max_command_change": float(np.max(np.abs(
                 np.subtract(new["applied"], base["applied"])))),
-            "closed_loop_target": args.target}
+            "closed_loop_target": args.target,
+            "closed_loop_s_no_shift": plain["s"], "closed_loop_sim_s_no_shift": plain["sim_s"],
+            "closed_loop_ratio_no_shift": plain["ratio"],
+            "closed_loop_tick_ms_no_shift": plain["tick_ms"]}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -398,6 +405,12 @@ def main(argv: list[str] | None = None) -> dict:
               f"{out['closed_loop_command_ms']:10.1f}  (RTI compute per step "
               f"{out['closed_loop_tick_ms_baseline']:.1f} / {out['closed_loop_tick_ms']:.1f} "
               f"ms; baseline = unpipelined RTI, new = pipelined)")
+        print(f"{'  pipelined, no open-loop shift':34s} {'':10s} "
+              f"{out['closed_loop_ratio_no_shift']:9.2f}x  (episode "
+              f"{out['closed_loop_s_no_shift']:.2f} s, its simulator steps "
+              f"{out['closed_loop_sim_s_no_shift']:.2f} s, RTI compute per step "
+              f"{out['closed_loop_tick_ms_no_shift']:.1f} ms; the ticks' extra rollout "
+              f"costs {out['closed_loop_tick_ms'] - out['closed_loop_tick_ms_no_shift']:.1f} ms)")
     for name in variants:
         print(f"timings {name}: {out[f'plan_timings_{name}']}")
     print(f"RTI tick (mean) [s]: {out['mpc_tick_timings_new']}")

@@ -10,7 +10,10 @@ At every control step k (shrinking horizon toward the plan's fixed end):
    augmented-Lagrangian cost with shifted multipliers, see :func:`gran_ddp.planner.mpc_cost`);
 3. one batched rollout of the policy ``u_t = clip(U_bar_t + alpha k_t + K_t (x_t - X_bar_t))``
    from the *measured* state for a few step sizes alpha (1, 1/2, 1/4 and 0, i.e. the shifted
-   plan under its own feedback); the trajectory of lowest cost becomes the new nominal;
+   plan under its own feedback), with ``RTIOptions.open_loop_shift`` also the shifted plan
+   open loop after its first command (a feedback law that amplifies a small deviation cannot
+   spoil that one: bench/mpc_trace.py); the trajectory of lowest cost becomes the new
+   nominal;
 4. "recompute only what changed": the Jacobians are corrected along the change of the
    nominal by the secant (Broyden) update of :func:`gran_ddp.ilqr.broyden_update`, and the
    ``refresh`` steps whose nominal drifted most since their last exact evaluation get exact
