@@ -100,8 +100,7 @@ class RealTimeIteration:
         self.B: np.ndarray | None = None
         self.drift: np.ndarray | None = None
         self.start_step = 0  # control step of X[0]
-        self.last_candidate = ""  # the rollout the last tick kept ("alpha=..." or
-        # "open_loop_shift")
+        self.last_candidate = ""  # rollout the last tick kept: "alpha=..." / "open_loop_shift"
         self.origin_step = 0  # step of the plan the multipliers belong to
         self.last_timings: dict[str, float] = {}
 
@@ -178,11 +177,7 @@ class RealTimeIteration:
         Xs0[0] = x0a
         alphas = self.options.alphas
         sc = self.options.speed_clip
-        clip = None if sc is None else (sc.newest, sc.previous, sc.T, sc.reach(N))
-        out = _policy_rollouts(dyn, Xs0, U0, bw.k, bw.K, alphas, o.u_lower, o.u_upper, clip)
-        if out is None and sc is not None:
-            out = _clipped_rollouts(dyn, Xs0, U0, bw.k, bw.K, alphas, o.u_lower, o.u_upper,
-                                    sc)
+        out = _candidate_rollouts(dyn, Xs0, U0, bw.k, bw.K, alphas, o.u_lower, o.u_upper, sc)
         if out is not None:
             Xs, Us = out
             Js = trajectory_costs(cst, Xs, Us)
@@ -195,7 +190,7 @@ class RealTimeIteration:
             Js = np.array([t[2] for t in trials])
         labels = [f"alpha={a:g}" for a in alphas]
         if self.options.open_loop_shift:
-            Xo, Uo = _shift_rollout(dyn, Xs0, U0, bw.k, o.u_lower, o.u_upper, clip, sc)
+            Xo, Uo = _shift_rollout(dyn, Xs0, U0, bw.k, o.u_lower, o.u_upper, sc)
             Jo = trajectory_costs(cst, Xo, Uo)
             Jo[~np.all(np.isfinite(Xo), axis=(1, 2))] = np.inf
             Xs, Us, Js = (np.concatenate([Xs, Xo]), np.concatenate([Us, Uo]),
@@ -235,23 +230,39 @@ class RealTimeIteration:
         return res
 
 
-def _clipped_rollouts(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray,
+def _candidate_rollouts(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray,
+                        K: np.ndarray, alphas: tuple[float, ...], lower: np.ndarray | None,
+                        upper: np.ndarray | None, clip: RolloutSpeedClip | None
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """A tick's policy rollouts with ``clip``: the dynamics' fast path if it has one, else
+    step by step when there is a clip (:func:`_stepped_rollouts`), else None (the caller
+    falls back to the line search's batched forward pass)."""
+    args = None if clip is None else (clip.newest, clip.previous, clip.T,
+                                      clip.reach(U.shape[0]))
+    out = _policy_rollouts(dyn, X, U, k, K, alphas, lower, upper, args)
+    if out is None and clip is not None:
+        out = _stepped_rollouts(dyn, X, U, k, K, alphas, lower, upper, clip)
+    return out
+
+
+def _stepped_rollouts(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray,
                       K: np.ndarray, alphas: tuple[float, ...], lower: np.ndarray | None,
-                      upper: np.ndarray | None, clip: RolloutSpeedClip
+                      upper: np.ndarray | None, clip: RolloutSpeedClip | None
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Policy rollouts (as ``rollout_policy``) with ``clip`` for dynamics without a fast
-    path, step by step: ``X`` [N+1, n] nominal (``X[0]`` the start), ``U``, ``k`` [N, m],
-    ``K`` [N, m, n] -> ``(X [S, N+1, n], U [S, N, m])`` for the S ``alphas``; the control
-    bounds are applied after the clip, as by the box guard."""
+    """Policy rollouts (as ``rollout_policy``) step by step, for dynamics without a fast
+    path: ``X`` [N+1, n] nominal (``X[0]`` the start), ``U``, ``k`` [N, m], ``K`` [N, m, n]
+    -> ``(X [S, N+1, n], U [S, N, m])`` for the S ``alphas``; with ``clip`` the control
+    bounds are applied after it, as by the box guard."""
     N = U.shape[0]
     a = np.asarray(alphas, dtype=np.float64)[:, None]
-    reach = clip.reach(N)
+    reach = None if clip is None else clip.reach(N)
     step = getattr(dyn, "f_batch", None)
     x = np.repeat(X[:1], len(a), 0)
     xs, us = [x], []
     for t in range(N):
         u = U[t][None] + a * k[t][None] + (x - X[t][None]) @ K[t].T
-        u = clip.clip(u, x, float(reach[t]))
+        if clip is not None:
+            u = clip.clip(u, x, float(reach[t]))
         if lower is not None or upper is not None:
             u = np.clip(u, lower, upper)
         x = (step(x, u, t) if step is not None
@@ -262,22 +273,13 @@ def _clipped_rollouts(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray
 
 
 def _shift_rollout(dyn: Dynamics, X: np.ndarray, U: np.ndarray, k: np.ndarray,
-                   lower: np.ndarray | None, upper: np.ndarray | None, clip: tuple | None,
-                   sc: RolloutSpeedClip | None) -> tuple[np.ndarray, np.ndarray]:
+                   lower: np.ndarray | None, upper: np.ndarray | None,
+                   clip: RolloutSpeedClip | None) -> tuple[np.ndarray, np.ndarray]:
     """The open-loop shift candidate: ``U`` [N, m] (the shifted plan, its first command
     already corrected for the measured start) rolled out open loop from ``X[0]`` (a policy
     rollout with K = 0 and alpha = 0, so through the same path and clips as the others):
     ``(X [1, N+1, n], U [1, N, m])``."""
     K0 = np.zeros(U.shape + (X.shape[1],))
-    out = _policy_rollouts(dyn, X, U, k, K0, (0.0,), lower, upper, clip)
-    if out is None and sc is not None:
-        out = _clipped_rollouts(dyn, X, U, k, K0, (0.0,), lower, upper, sc)
-    if out is None:
-        x, xs = X[:1], [X[:1]]
-        u = U if lower is None and upper is None else np.clip(U, lower, upper)
-        step = getattr(dyn, "f_batch", None)
-        for t in range(U.shape[0]):
-            x = step(x, u[t][None], t) if step is not None else dyn.f(x[0], u[t], t)[None]
-            xs.append(x)
-        out = (np.stack(xs, 1), u[None])
-    return out
+    out = _candidate_rollouts(dyn, X, U, k, K0, (0.0,), lower, upper, clip)
+    return out if out is not None else _stepped_rollouts(dyn, X, U, k, K0, (0.0,), lower,
+                                                         upper, None)

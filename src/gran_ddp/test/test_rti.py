@@ -273,10 +273,10 @@ def _box_speeds(system, X: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("dv", [0.12, -0.12])
 def test_speed_clipped_fast_rollouts_equal_the_step_by_step_reference(setup, backend, dv):
     """The fast paths' speed clip (gran_model.gnn_fast / gnn_numpy) is the box guard's
-    terminal-speed interval applied step by step (rti._clipped_rollouts on f_batch), and it
+    terminal-speed interval applied step by step (rti._stepped_rollouts on f_batch), and it
     acts: the same rollouts without it end faster than the bound."""
     from gran_ddp.granular_system import GranularSystem
-    from gran_ddp.rti import _clipped_rollouts
+    from gran_ddp.rti import _stepped_rollouts
     model, _, cfg, res, _ = setup
     system = GranularSystem(model, rollout_backend=backend)
     clip = _speed_clip(cfg, system)
@@ -290,7 +290,7 @@ def test_speed_clipped_fast_rollouts_equal_the_step_by_step_reference(setup, bac
     args = (X0, res.U, k, K, np.array(alphas), -cfg.u_max, cfg.u_max)
     Xf, Uf = system.rollout_policy(*args, speed_clip=(clip.newest, clip.previous, clip.T,
                                                       clip.reach(N)))
-    Xr, Ur = _clipped_rollouts(system, X0, res.U, k, K, alphas, -cfg.u_max, cfg.u_max, clip)
+    Xr, Ur = _stepped_rollouts(system, X0, res.U, k, K, alphas, -cfg.u_max, cfg.u_max, clip)
     np.testing.assert_allclose(Uf, Ur, rtol=0, atol=1e-9)
     np.testing.assert_allclose(Xf, Xr, rtol=0, atol=1e-9)
     v_end = _box_speeds(system, Xf[:, -1])

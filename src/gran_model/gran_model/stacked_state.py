@@ -195,7 +195,7 @@ class StackedLayout:
 
 
 def check_speed_clip(speed_clip: tuple | None, n: int, T: int
-                        ) -> tuple[int, int, float, np.ndarray] | None:
+                     ) -> tuple[int, int, float, np.ndarray] | None:
     """The ``speed_clip`` argument of the fast paths' ``rollout_policy`` (gran_model.gnn_fast,
     gran_model.gnn_numpy), checked: ``(i_new, i_prev, T, reach [T])`` clips command t of a
     T-step rollout to ``[(-reach_t - v_t) / T, (reach_t - v_t) / T]`` with the box speed
