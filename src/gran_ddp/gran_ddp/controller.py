@@ -84,7 +84,8 @@ def guard_command(guard: BoxGuard, executor: PlanExecutor, cmd: Command, p_prev:
 
 @dataclass
 class ReplanInfo:
-    """One MPC re-plan: ``seconds`` of compute (a pipelined RTI: its preparation phase, run
+    """One MPC re-plan (``solve``: a full warm-started solve, else an RTI tick):
+    ``seconds`` of compute (a pipelined RTI: its preparation phase, run
     before the step's state arrived); ``latency`` [s] from the step's measured state to its
     plan being installed (pipelined: the wait for the preparation, if still running; else
     the whole re-plan)."""
@@ -94,6 +95,7 @@ class ReplanInfo:
     cost: float
     seconds: float
     latency: float = 0.0
+    solve: bool = False  # a warm-started solve's plan (rti_resolve_every), not a tick's
 
 
 class ClosedLoopController:
@@ -101,7 +103,7 @@ class ClosedLoopController:
                  replan_interval: int = 1, brake_time: float = 0.25,
                  mpc_scheme: str = "rti", box_guard: bool = True,
                  rti_pipeline: bool = True, prepare_pool: Executor | None = None,
-                 rti_iterations: int = 1) -> None:
+                 rti_iterations: int = 1, rti_resolve_every: int = 0) -> None:
         """``mpc_scheme``: "rti" (default; one real-time iteration of gran_ddp.rti every
         ``replan_interval`` steps, 1 = every step) or "replan" (a warm-started plan of
         ``cfg.mpc_iterations`` iterations every ``replan_interval`` steps). ``box_guard``:
@@ -110,7 +112,10 @@ class ClosedLoopController:
         ``rti_pipeline``: prepare each RTI tick after the previous command, from the model's
         prediction (module docstring); ``prepare_pool`` runs that preparation concurrently.
         ``rti_iterations``: Gauss-Newton iterations per MPC tick (1: the real-time iteration;
-        each further one costs one more tick)."""
+        each further one costs one more tick). ``rti_resolve_every``: every this many steps
+        after the first plan (0: never) the RTI tick also weighs a warm-started solve of up
+        to ``cfg.mpc_iterations`` iterations (as ``mpc_scheme="replan"``) from the same state;
+        when the solve's plan costs least, the RTI restarts about it (:meth:`_resolve`)."""
         from gran_ddp.granular_system import GranularSystem
         if mpc_scheme not in ("rti", "replan"):
             raise ValueError(f"mpc_scheme must be 'rti' or 'replan', got {mpc_scheme!r}")
@@ -122,6 +127,10 @@ class ClosedLoopController:
         if not (isinstance(rti_iterations, int) and rti_iterations >= 1):
             raise ValueError(f"rti_iterations must be an integer >= 1, got {rti_iterations!r}")
         self.rti_iterations = rti_iterations
+        if not (isinstance(rti_resolve_every, int) and rti_resolve_every >= 0):
+            raise ValueError(f"rti_resolve_every must be an integer >= 0 steps, got "
+                             f"{rti_resolve_every!r}")
+        self.rti_resolve_every = rti_resolve_every
         self.prepare_pool = prepare_pool
         # the prepared tick: (step, Future or result, compute seconds or None)
         self._pending: tuple[int, Future | ILQRResult | None, float | None] | None = None
@@ -170,20 +179,7 @@ class ClosedLoopController:
         self.last_result = (result, start_step)  # warm start of MPC re-plans (multipliers)
         self.rti = None
         if self.mode is ExecutionMode.MPC and self.mpc_scheme == "rti":
-            from gran_ddp.ilqr import ILQROptions
-            from gran_ddp.planner import mpc_cost_factory
-            from gran_ddp.rti import RealTimeIteration, RTIOptions
-
-            clip = None
-            if self.cfg.mpc_guarded_rollouts:
-                lay = self.system.layout
-                clip = make_box_guard(self.cfg, self.dt).speed_clip(lay.box_x_index(-1),
-                                                                     lay.box_x_index(-2))
-            self.rti = RealTimeIteration(
-                self.system, mpc_cost_factory(self.model, target, self.cfg, result),
-                ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max),
-                RTIOptions(speed_clip=clip, open_loop_shift=self.cfg.mpc_open_loop_shift))
-            self.rti.reset(result, start_step)
+            self.rti = self._make_rti(result, start_step, target)
         self.guard = self._make_guard()  # from the cfg of this plan
         self.guard_counts.clear()
         self.target = target
@@ -192,6 +188,56 @@ class ClosedLoopController:
         self.commanded.clear()
         self.replans.clear()
         self.last_replan = None
+
+    def _make_rti(self, result: ILQRResult, start_step: int, target: Target) -> object:
+        """A gran_ddp.rti.RealTimeIteration started from ``result`` (the plan of
+        ``start_step``), whose ticks' cost has ``result``'s multipliers."""
+        from gran_ddp.ilqr import ILQROptions
+        from gran_ddp.planner import mpc_cost_factory
+        from gran_ddp.rti import RealTimeIteration, RTIOptions
+
+        clip = None
+        if self.cfg.mpc_guarded_rollouts:
+            lay = self.system.layout
+            clip = make_box_guard(self.cfg, self.dt).speed_clip(lay.box_x_index(-1),
+                                                                 lay.box_x_index(-2))
+        rti = RealTimeIteration(
+            self.system, mpc_cost_factory(self.model, target, self.cfg, result),
+            ILQROptions(u_lower=-self.cfg.u_max, u_upper=self.cfg.u_max),
+            RTIOptions(speed_clip=clip, open_loop_shift=self.cfg.mpc_open_loop_shift))
+        rti.reset(result, start_step)
+        return rti
+
+    def _resolve_due(self, step: int) -> bool:
+        """True when the MPC tick of ``step`` is a full warm-started solve
+        (``rti_resolve_every``)."""
+        R = self.rti_resolve_every
+        return R > 0 and step > self.start_step and (step - self.start_step) % R == 0
+
+    def _resolve(self, rti: object, step: int, x: np.ndarray, u_prev: np.ndarray
+                 ) -> ILQRResult | None:
+        """The MPC tick of ``step`` from ``x`` [n] with one more candidate: a warm-started
+        solve of up to ``cfg.mpc_iterations`` iterations from ``rti``'s shifted nominal
+        commands, with the multipliers of the last full solve shifted
+        (gran_ddp.planner.plan). One Gauss-Newton step per tick can stay in a poor nominal
+        for the rest of an episode after a large deviation (bench/mpc_trace.py, example1:
+        the predicted terminal error stayed at 15-17 mm from step 18 to step 86); a solve can
+        leave it. The tick rolls the solve's commands out open loop beside its own candidates
+        (RealTimeIteration.tick ``extra``); when they cost least under the tick's cost, the
+        solve's plan (its own gains and multipliers) is returned with ``start`` "resolve",
+        and :meth:`_install_replan` restarts the RTI about it; else the tick's plan."""
+        s = step - rti.start_step
+        U0 = rti.U[s:]
+        if len(U0) < 2:
+            return None
+        prev, prev_start = self.last_result
+        solved, _, _ = plan(self.model, self.target, self.cfg, x0=x, U0=U0,
+                            max_iterations=self.cfg.mpc_iterations, warm=prev,
+                            shift=step - prev_start)
+        result = self._ticks(rti, step, x, u_prev, extra=solved.U[None])
+        if rti.last_candidate == "extra=0":
+            return replace(solved, start="resolve")
+        return result
 
     def disengage(self) -> None:
         self._drain()
@@ -265,7 +311,8 @@ class ClosedLoopController:
             # the measured frames k-C+1..k and the model's newest frame k+1 (the model's
             # own output would round the measured history to its dtype)
             x_pred = np.concatenate([X[block:], system.f(X, u)[-block:]])
-            return self._ticks(rti, nxt, x_pred, u), time.perf_counter() - t0
+            work = self._resolve if self._resolve_due(nxt) else self._ticks
+            return work(rti, nxt, x_pred, u), time.perf_counter() - t0
 
         if self.prepare_pool is None:
             result, seconds = prepare()
@@ -273,11 +320,14 @@ class ClosedLoopController:
         else:
             self._pending = (nxt, self.prepare_pool.submit(prepare), None)
 
-    def _ticks(self, rti: object, step: int, x: np.ndarray, u_prev: np.ndarray
-               ) -> ILQRResult | None:
+    def _ticks(self, rti: object, step: int, x: np.ndarray, u_prev: np.ndarray,
+               extra: np.ndarray | None = None) -> ILQRResult | None:
         """``rti_iterations`` RTI iterations at ``step`` from ``x``: each after the first
-        linearises about the nominal the one before left (its X[0] is ``x``)."""
-        result = rti.tick(step, x, u_prev)
+        linearises about the nominal the one before left (its X[0] is ``x``); ``extra``:
+        candidate commands of the first (RealTimeIteration.tick)."""
+        result = rti.tick(step, x, u_prev, extra=extra)
+        if extra is not None and rti.last_candidate.startswith("extra"):
+            return result  # the caller takes the candidate's own plan
         costs = [] if result is None else [result.cost]
         for _ in range(self.rti_iterations - 1):
             if result is None:
@@ -315,8 +365,13 @@ class ClosedLoopController:
         end = self.end_step
         self.executor.set_plan(StoredPlan.from_result(result, step))
         self.end_step = end
-        self.replans.append(ReplanInfo(step, result.iterations, result.cost, seconds, latency))
+        solve = self.rti is not None and result.start == "resolve"
+        self.replans.append(ReplanInfo(step, result.iterations, result.cost, seconds, latency,
+                                       solve))
         self.last_replan = (result, step)
+        if solve:  # the RTI restarts about the solve's plan and multipliers
+            self.last_result = (result, step)
+            self.rti = self._make_rti(result, step, self.target)
 
     def _guarded(self, cmd: Command) -> Command:
         """cmd projected by the box guard (from the exact box position and velocity of the
@@ -354,7 +409,8 @@ class ClosedLoopController:
             self._drain()
             t0 = time.perf_counter()
             u_prev = self.executor.last_u if self.executor.last_u is not None else np.zeros(1)
-            result = self._ticks(self.rti, step, X, u_prev)
+            work = self._resolve if self._resolve_due(step) else self._ticks
+            result = work(self.rti, step, X, u_prev)
             if result is None:
                 return
             seconds = time.perf_counter() - t0

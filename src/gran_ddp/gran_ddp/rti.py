@@ -100,7 +100,8 @@ class RealTimeIteration:
         self.B: np.ndarray | None = None
         self.drift: np.ndarray | None = None
         self.start_step = 0  # control step of X[0]
-        self.last_candidate = ""  # rollout the last tick kept: "alpha=..." / "open_loop_shift"
+        # rollout the last tick kept: "alpha=...", "open_loop_shift" or "extra=i"
+        self.last_candidate = ""
         self.origin_step = 0  # step of the plan the multipliers belong to
         self.last_timings: dict[str, float] = {}
 
@@ -125,11 +126,14 @@ class RealTimeIteration:
     def clear(self) -> None:
         self.X = self.U = self.A = self.B = self.drift = None
 
-    def tick(self, step: int, x: np.ndarray, u_prev: np.ndarray | float = 0.0
-             ) -> ILQRResult | None:
+    def tick(self, step: int, x: np.ndarray, u_prev: np.ndarray | float = 0.0,
+             extra: np.ndarray | None = None) -> ILQRResult | None:
         """One RTI iteration for control step ``step`` from the measured state ``x`` [n];
-        ``u_prev`` [m]: the command applied at step-1 (control-change penalty). Returns the
-        new plan (``X[0] = x``; horizon up to the plan's end) or None when no step is left."""
+        ``u_prev`` [m]: the command applied at step-1 (control-change penalty). ``extra``
+        [E, N, m]: further command sequences over the remaining N steps, rolled out open loop
+        from ``x`` and kept when one costs least under this tick's cost (``last_candidate``
+        "extra=i"; e.g. a warm-started solve's plan, gran_ddp.controller). Returns the new
+        plan (``X[0] = x``; horizon up to the plan's end) or None when no step is left."""
         if self.X is None:
             raise RuntimeError("RealTimeIteration.tick before reset()")
         s = int(step) - self.start_step
@@ -196,6 +200,18 @@ class RealTimeIteration:
             Xs, Us, Js = (np.concatenate([Xs, Xo]), np.concatenate([Us, Uo]),
                           np.concatenate([Js, Jo]))
             labels.append("open_loop_shift")
+        if extra is not None:
+            extra = np.asarray(extra, dtype=np.float64)
+            if extra.ndim != 3 or extra.shape[1:] != Ua.shape:
+                raise ValueError(f"extra must be [E, {N}, {m}] command sequences, got "
+                                 f"{extra.shape}")
+            for i, Ue in enumerate(extra):
+                Xe, Ue = _shift_rollout(dyn, Xs0, Ue, bw.k, o.u_lower, o.u_upper, sc)
+                Je = trajectory_costs(cst, Xe, Ue)
+                Je[~np.all(np.isfinite(Xe), axis=(1, 2))] = np.inf
+                Xs, Us, Js = (np.concatenate([Xs, Xe]), np.concatenate([Us, Ue]),
+                              np.concatenate([Js, Je]))
+                labels.append(f"extra={i}")
         best = int(np.argmin(Js))
         self.last_candidate = labels[best]
         if not np.isfinite(Js[best]):

@@ -42,14 +42,14 @@ MODES = ("open_loop", "feedback", "mpc")
 WEIGHT_NAMES = tuple(f.name for f in fields(CostWeights) if f.type in ("float", float)) + (
     "mpc_control_weight", "control_final", "feedback_gain", "max_feedback", "plan_starts",
     "mpc_plan_starts", "mpc_al_penalty", "mpc_guarded_rollouts", "mpc_open_loop_shift",
-    "feedback_penalty", "rti_pipeline", "rti_iterations")
+    "feedback_penalty", "rti_pipeline", "rti_iterations", "rti_resolve_every")
 # PlannerConfig fields, not weights (max_feedback 0: no bound)
 PLANNER_NAMES = ("mpc_control_weight", "control_final", "feedback_gain", "max_feedback",
                  "plan_starts", "mpc_plan_starts", "mpc_al_penalty", "mpc_guarded_rollouts",
                  "mpc_open_loop_shift", "feedback_penalty")
 PLANNER_FLAGS = ("mpc_guarded_rollouts", "mpc_open_loop_shift")  # swept as 0 / 1
 # ClosedLoopController options (values checked and converted by _controller_value)
-CONTROLLER_NAMES = ("rti_pipeline", "rti_iterations")
+CONTROLLER_NAMES = ("rti_pipeline", "rti_iterations", "rti_resolve_every")
 
 
 def _controller_value(name: str, v: float) -> bool | int:
@@ -60,8 +60,9 @@ def _controller_value(name: str, v: float) -> bool | int:
         if v not in (0.0, 1.0):
             raise ValueError(f"rti_pipeline is a flag, its values must be 0 or 1, got {v}")
         return bool(v)
-    if v != int(v) or v < 1:
-        raise ValueError(f"rti_iterations must be integers >= 1, got {v}")
+    low = 0 if name == "rti_resolve_every" else 1
+    if v != int(v) or v < low:
+        raise ValueError(f"{name} must be integers >= {low}, got {v}")
     return int(v)
 
 

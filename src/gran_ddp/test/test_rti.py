@@ -358,3 +358,77 @@ def test_open_loop_shift_candidate_is_kept_when_it_costs_least(setup):
     cost, _ = mpc_cost_factory(model, target, cfg, res)(x, len(ols.U), 3)
     assert trajectory_costs(cost, ols.X[None], ols.U[None])[0] == pytest.approx(ols.cost,
                                                                                 rel=1e-9)
+
+
+def test_a_tick_keeps_an_extra_candidate_only_when_it_costs_least(setup):
+    """RealTimeIteration.tick ``extra``: a candidate that costs more than the tick's own
+    leaves the tick bitwise unchanged; the tick's own best commands given as a candidate
+    tie with it (the first of equals is kept); a cheaper one is kept and is its open-loop
+    rollout from the measurement; a wrong shape is refused."""
+    model, target, cfg, res, system = setup
+
+    def fresh() -> RealTimeIteration:
+        r = RealTimeIteration(system, mpc_cost_factory(model, target, cfg, res),
+                              ILQROptions(u_lower=-cfg.u_max, u_upper=cfg.u_max))
+        r.reset(res, start_step=5)
+        return r
+
+    rng = np.random.default_rng(1)
+    x = res.X[1] + 1e-3 * rng.standard_normal(res.X.shape[1])
+    plain = fresh().tick(6, x, res.U[0])
+    bad = np.full((1, 15, 1), cfg.u_max)
+    r = fresh()
+    out = r.tick(6, x, res.U[0], extra=bad)
+    assert r.last_candidate != "extra=0"
+    np.testing.assert_array_equal(out.U, plain.U)
+    np.testing.assert_array_equal(out.X, plain.X)
+    # a plan of more iterations from x is cheaper than one Gauss-Newton step
+    better, _, _ = plan(model, target, cfg, x0=x, U0=plain.U, max_iterations=6, warm=res,
+                        shift=1)
+    r = fresh()
+    out = r.tick(6, x, res.U[0], extra=np.stack([bad[0], better.U]))
+    assert r.last_candidate == "extra=1" and out.cost < plain.cost
+    np.testing.assert_allclose(out.X, system.rollout(x, better.U), atol=1e-9)
+    with pytest.raises(ValueError, match="extra must be"):
+        fresh().tick(6, x, res.U[0], extra=np.zeros((1, 14, 1)))
+
+
+def test_a_resolve_weighs_a_warm_solve_and_restarts_the_rti_about_it(setup):
+    """rti_resolve_every = 4: the ticks of steps 9, 13 and 17 also weigh a warm-started
+    solve (gran_ddp.planner.plan from the measured state, the RTI's shifted nominal commands
+    and the last solve's multipliers shifted); where its plan costs least it is installed
+    and the RTI restarts about it, else the tick's plan stays. The pipelined loop equals the
+    unpipelined one on an exact model, as for plain ticks."""
+    model, target, cfg, res, system = setup
+    L = system.layout
+    ctrl, x = _engaged_mpc(setup, rti_pipeline=False, box_guard=False, rti_resolve_every=4)
+    us, restarted = [], []
+    for s in range(5, 5 + res.horizon):
+        before = ctrl.rti
+        if s in (9, 13, 17):  # what the resolve of step s weighs
+            warm, at = ctrl.last_result
+            expected, _, _ = plan(model, target, cfg, x0=x,
+                                  U0=ctrl.rti.U[s - ctrl.rti.start_step:],
+                                  max_iterations=cfg.mpc_iterations, warm=warm,
+                                  shift=s - at)
+        cmd = ctrl.command(s)
+        us.append(float(cmd.u[0]))
+        if ctrl.rti is not before:
+            restarted.append(s)
+            assert ctrl.rti.origin_step == s and ctrl.last_result[1] == s
+            np.testing.assert_array_equal(ctrl.rti.U, expected.U)
+            assert us[-1] == pytest.approx(float(expected.U[0, 0]), abs=1e-12)
+        x = system.f(x, cmd.u)
+        z, box = L.unstack(x)
+        ctrl.add_state(s + 1, z[-1], box[-1])
+    assert restarted == [r.step for r in ctrl.replans if r.solve]
+    assert restarted and set(restarted) <= {9, 13, 17}
+    assert all(r.iterations == 1 for r in ctrl.replans if not r.solve)
+    u_plain, _ = _run_mpc(setup, system.f, rti_pipeline=False, box_guard=False)
+    assert not np.array_equal(np.array(us), u_plain)
+    u_pipe, _ = _run_mpc(setup, system.f, rti_pipeline=True, box_guard=False,
+                         rti_resolve_every=4)
+    np.testing.assert_array_equal(u_pipe, np.array(us))
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="rti_resolve_every must be an integer >= 0"):
+            ClosedLoopController(model, cfg, mode="mpc", rti_resolve_every=bad)

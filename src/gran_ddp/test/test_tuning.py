@@ -111,6 +111,10 @@ def test_grid_parsing_and_bad_values():
         parse_grid(["rti_iterations=1.5"])
     with pytest.raises(ValueError, match="rti_iterations must be integers >= 1"):
         parse_grid(["rti_iterations=0"])
+    assert controller_options({"rti_resolve_every": 10.0}) == {"rti_resolve_every": 10}
+    assert parse_grid(["rti_resolve_every=0"]) == [{"rti_resolve_every": 0.0}]
+    with pytest.raises(ValueError, match="rti_resolve_every must be integers >= 0"):
+        parse_grid(["rti_resolve_every=2.5"])
     with pytest.raises(ValueError, match="rti_pipeline is a flag"):
         parse_grid(["rti_pipeline=2"])
 
