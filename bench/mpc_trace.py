@@ -29,7 +29,9 @@ from pathlib import Path
 import numpy as np
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
+    """Run the trace (``argv``: the command line, default sys.argv); returns what --json
+    writes."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True)
     ap.add_argument("--target", required=True, help="preset name or target .npz")
@@ -37,7 +39,7 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                     help="PlannerConfig overrides as a tune setting (gran_ddp.tuning), e.g. "
                     "mpc_open_loop_shift=1")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     from gran_common.threads import apply_thread_policy
     apply_thread_policy(1)
@@ -45,7 +47,7 @@ def main() -> None:
     from gran_ddp.al_ilqr import AugmentedCost
     from gran_ddp.inprocess_loop import run_closed_loop
     from gran_ddp.targets import load_target
-    from gran_ddp.tuning import parse_grid, setting_config
+    from gran_ddp.tuning import controller_options, parse_grid, setting_config
     from gran_eval.metrics import rmse
     from gran_model.model_io import load_model
 
@@ -76,7 +78,7 @@ def main() -> None:
             speeds["v_N_open_loop"] = box_speed(ol[0][0, -1])
         return out
 
-    def traced_tick(self, step, x, u_prev=0.0):  # noqa: ANN001, ANN202
+    def traced_tick(self, step, x, u_prev=0.0, extra=None):  # noqa: ANN001, ANN202
         captured: dict = {}
         factory = self.cost_factory
 
@@ -89,7 +91,7 @@ def main() -> None:
         s = int(step) - self.start_step
         nominal = self.X[s:].copy() if 0 <= s < len(self.X) else None
         try:
-            res = original_tick(self, step, x, u_prev)
+            res = original_tick(self, step, x, u_prev, extra)
         finally:
             self.cost_factory = factory
         if res is None:
@@ -122,7 +124,8 @@ def main() -> None:
     rti.RealTimeIteration.tick = traced_tick
     rti._policy_rollouts = traced_rollouts
     try:
-        result = run_closed_loop(model, target, cfg, mode="mpc")
+        result = run_closed_loop(model, target, cfg, mode="mpc",
+                                 controller=controller_options(setting))
     finally:
         rti.RealTimeIteration.tick = original_tick
         rti._policy_rollouts = original_rollouts
@@ -134,10 +137,11 @@ def main() -> None:
             f"{row[k]:>16s}" if isinstance(row[k], str) else f"{row[k]:16.4g}"
             for k in keys))
     print(json.dumps(summary))
+    out = {"closed_loop": summary, "model": args.model, "target": args.target,
+           "setting": setting, "ticks": ticks}
     if args.json:
-        Path(args.json).write_text(json.dumps({"closed_loop": summary, "model": args.model,
-                                               "target": args.target, "setting": setting,
-                                               "ticks": ticks}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return out
 
 
 if __name__ == "__main__":

@@ -221,7 +221,7 @@ class ClosedLoopController:
         commands, with the multipliers of the last full solve shifted
         (gran_ddp.planner.plan). One Gauss-Newton step per tick can stay in a poor nominal
         for the rest of an episode after a large deviation (bench/mpc_trace.py, example1:
-        the predicted terminal error stayed at 15-17 mm from step 18 to step 86); a solve can
+        the predicted terminal error stayed at 15-17.5 mm from step 26 to step 86); a solve can
         leave it. The tick rolls the solve's commands out open loop beside its own candidates
         (RealTimeIteration.tick ``extra``); when they cost least under the tick's cost, the
         solve's plan (its own gains and multipliers) is returned with ``start`` "resolve",

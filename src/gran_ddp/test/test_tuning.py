@@ -87,6 +87,32 @@ def test_mpc_replans_every_step_and_meets_the_hard_constraints(setup, monkeypatc
     assert 0.2 - 1e-9 <= res.box_x_min and res.box_x_max <= 0.8 + 1e-9
 
 
+def test_mpc_trace_records_every_tick_and_leaves_the_loop_unchanged(setup):
+    """bench/mpc_trace.py (the diagnosis of README "MPC's re-plan penalty") on the tiny
+    tuning target, with resolves every 10 steps: one row per RTI tick (also the ticks that
+    weigh a solve), and the traced loop's A-D equals the untraced loop's bit for bit."""
+    import importlib.util
+
+    from gran_ddp.inprocess_loop import run_closed_loop
+    from gran_ddp.planner import PlannerConfig
+    from gran_model.model_io import load_model
+    from rosutil import ROOT
+
+    spec = importlib.util.spec_from_file_location("mpc_trace", ROOT / "bench" / "mpc_trace.py")
+    trace = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(trace)
+    tfile = setup / "suite" / "tuning" / "tune_tiny.npz"
+    out = trace.main(["--model", str(setup / "model"), "--target", str(tfile),
+                      "--set", "rti_resolve_every=10"])
+    model = load_model(setup / "model")
+    C = model.history
+    plain = run_closed_loop(model, tfile, PlannerConfig(), "mpc",
+                            controller={"rti_resolve_every": 10})
+    assert out["closed_loop"]["A_D_mm"] == plain.A_D_mm
+    assert [t["step"] for t in out["ticks"]] == list(range(C + 1, C + STEPS - 1))
+    assert all(np.isfinite(t["predicted_terminal_mm"]) for t in out["ticks"])
+
+
 def test_grid_parsing_and_bad_values():
     from gran_ddp.tuning import parse_grid
 
