@@ -11,7 +11,7 @@ ddp_node:
     mpc_plan_starts: 3     # the same for the mpc mode's first plan (tuning targets)
     replan_interval: 1     # MPC: a real-time iteration every this many steps
     rti_iterations: 1      # MPC: Gauss-Newton iterations per tick
-    rti_resolve_every: 0   # MPC: a warm-started solve every this many steps (0: never)
+    rti_resolve_every: 0   # MPC: weigh a warm-started solve every this many steps (0: never)
     u_max: 8.0             # [m/s^2] control bound
     control_weight: 0.03   # [s^4/m^2] R of open_loop and feedback plans
     mpc_control_weight: 0.03  # [s^4/m^2] R of mpc plans and re-plans (tuning targets)

@@ -84,7 +84,8 @@ def guard_command(guard: BoxGuard, executor: PlanExecutor, cmd: Command, p_prev:
 
 @dataclass
 class ReplanInfo:
-    """One MPC re-plan (``solve``: a full warm-started solve, else an RTI tick):
+    """One MPC re-plan (``solve``: the plan installed is a warm-started solve's, else the
+    RTI tick's):
     ``seconds`` of compute (a pipelined RTI: its preparation phase, run
     before the step's state arrived); ``latency`` [s] from the step's measured state to its
     plan being installed (pipelined: the wait for the preparation, if still running; else
@@ -209,7 +210,7 @@ class ClosedLoopController:
         return rti
 
     def _resolve_due(self, step: int) -> bool:
-        """True when the MPC tick of ``step`` is a full warm-started solve
+        """True when the MPC tick of ``step`` also weighs a warm-started solve
         (``rti_resolve_every``)."""
         R = self.rti_resolve_every
         return R > 0 and step > self.start_step and (step - self.start_step) % R == 0

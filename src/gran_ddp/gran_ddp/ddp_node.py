@@ -59,9 +59,10 @@ SPECS = [
               "many steps", 1, 10_000),
     ParamSpec("rti_iterations", 1, "MPC: Gauss-Newton iterations per tick (1: the real-time "
               "iteration; each more costs one more tick)", 1, 100),
-    ParamSpec("rti_resolve_every", 0, "MPC: every this many steps the tick is a warm-started "
-              "solve of up to mpc_iterations iterations, which restarts the real-time iteration "
-              "(0: never)", 0, 10_000),
+    ParamSpec("rti_resolve_every", 0, "MPC: every this many steps the tick also weighs a "
+              "warm-started solve of up to mpc_iterations iterations and, when it costs least, "
+              "restarts the real-time iteration about it (0: never; measured on the tuning "
+              "targets, not the default: results/tuning/rti_resolve_every)", 0, 10_000),
     ParamSpec("u_max", 8.0, "[m/s^2] bound on |u|", 0.01, 1000.0),
     ParamSpec("control_weight", 0.03, "[s^4/m^2] R of open_loop and feedback plans", 0.0, 1e6),
     ParamSpec("mpc_control_weight", 0.03, "[s^4/m^2] R of the mpc mode's plan and re-plans "
