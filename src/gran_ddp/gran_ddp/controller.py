@@ -215,6 +215,13 @@ class ClosedLoopController:
         R = self.rti_resolve_every
         return R > 0 and step > self.start_step and (step - self.start_step) % R == 0
 
+    def _replan_tick(self, rti: object, step: int, x: np.ndarray, u_prev: np.ndarray
+                     ) -> ILQRResult | None:
+        """The MPC re-plan of ``step`` from ``x``: :meth:`_resolve` when one is due, else
+        :meth:`_ticks` (pipelined preparation and unpipelined re-plan alike)."""
+        work = self._resolve if self._resolve_due(step) else self._ticks
+        return work(rti, step, x, u_prev)
+
     def _resolve(self, rti: object, step: int, x: np.ndarray, u_prev: np.ndarray
                  ) -> ILQRResult | None:
         """The MPC tick of ``step`` from ``x`` [n] with one more candidate: a warm-started
@@ -312,8 +319,7 @@ class ClosedLoopController:
             # the measured frames k-C+1..k and the model's newest frame k+1 (the model's
             # own output would round the measured history to its dtype)
             x_pred = np.concatenate([X[block:], system.f(X, u)[-block:]])
-            work = self._resolve if self._resolve_due(nxt) else self._ticks
-            return work(rti, nxt, x_pred, u), time.perf_counter() - t0
+            return self._replan_tick(rti, nxt, x_pred, u), time.perf_counter() - t0
 
         if self.prepare_pool is None:
             result, seconds = prepare()
@@ -410,8 +416,7 @@ class ClosedLoopController:
             self._drain()
             t0 = time.perf_counter()
             u_prev = self.executor.last_u if self.executor.last_u is not None else np.zeros(1)
-            work = self._resolve if self._resolve_due(step) else self._ticks
-            result = work(self.rti, step, X, u_prev)
+            result = self._replan_tick(self.rti, step, X, u_prev)
             if result is None:
                 return
             seconds = time.perf_counter() - t0

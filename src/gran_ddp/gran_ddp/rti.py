@@ -193,25 +193,21 @@ class RealTimeIteration:
             Us = np.stack([t[1] for t in trials])
             Js = np.array([t[2] for t in trials])
         labels = [f"alpha={a:g}" for a in alphas]
-        if self.options.open_loop_shift:
-            Xo, Uo = _shift_rollout(dyn, Xs0, U0, bw.k, o.u_lower, o.u_upper, sc)
-            Jo = trajectory_costs(cst, Xo, Uo)
-            Jo[~np.all(np.isfinite(Xo), axis=(1, 2))] = np.inf
-            Xs, Us, Js = (np.concatenate([Xs, Xo]), np.concatenate([Us, Uo]),
-                          np.concatenate([Js, Jo]))
-            labels.append("open_loop_shift")
+        # open-loop candidates: the shifted plan (its first command corrected) and extras
+        open_loop = [("open_loop_shift", U0)] if self.options.open_loop_shift else []
         if extra is not None:
             extra = np.asarray(extra, dtype=np.float64)
             if extra.ndim != 3 or extra.shape[1:] != Ua.shape:
                 raise ValueError(f"extra must be [E, {N}, {m}] command sequences, got "
                                  f"{extra.shape}")
-            for i, Ue in enumerate(extra):
-                Xe, Ue = _shift_rollout(dyn, Xs0, Ue, bw.k, o.u_lower, o.u_upper, sc)
-                Je = trajectory_costs(cst, Xe, Ue)
-                Je[~np.all(np.isfinite(Xe), axis=(1, 2))] = np.inf
-                Xs, Us, Js = (np.concatenate([Xs, Xe]), np.concatenate([Us, Ue]),
-                              np.concatenate([Js, Je]))
-                labels.append(f"extra={i}")
+            open_loop += [(f"extra={i}", Ue) for i, Ue in enumerate(extra)]
+        for label, Uc in open_loop:
+            Xo, Uo = _shift_rollout(dyn, Xs0, Uc, bw.k, o.u_lower, o.u_upper, sc)
+            Jo = trajectory_costs(cst, Xo, Uo)
+            Jo[~np.all(np.isfinite(Xo), axis=(1, 2))] = np.inf
+            Xs, Us, Js = (np.concatenate([Xs, Xo]), np.concatenate([Us, Uo]),
+                          np.concatenate([Js, Jo]))
+            labels.append(label)
         best = int(np.argmin(Js))
         self.last_candidate = labels[best]
         if not np.isfinite(Js[best]):
