@@ -5,8 +5,11 @@ pure APIC) in brackets after it, and what the tests require; numbers are rounded
 README prints them. Out-of-band values are marked bold.
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/physics_table.py
-       --json bench/results/validate_sim.json
-       [--before bench/results/validate_sim_apic.json] [--label-before APIC]
+       --json bench/results/validate_sim.json [--json more.json ...]
+       [--before bench/results/validate_sim_apic.json ...] [--label-before APIC]
+Several --json (or --before) files are merged, e.g. the per-material runs of
+validate_sim.py --materials ngf / dp. The convergence rows are the consecutive resolutions
+of the series (20 -> 40, 40 -> 80).
 """
 from __future__ import annotations
 
@@ -28,10 +31,27 @@ def _collapse(doc: dict, m: str, a: float, L0: float) -> dict | None:
     return None
 
 
-def _conv(doc: dict, m: str, a: float) -> tuple[float, float] | None:
+def merge(docs: list[dict]) -> dict:
+    """One document of several validate_sim.py JSON files (their case lists joined)."""
+    out: dict = {"layer": [], "collapse": [], "convergence": []}
+    for d in docs:
+        for key, val in d.items():
+            if key in out:
+                out[key] += val
+            else:
+                out.setdefault(key, val)
+    return out
+
+
+def levels(doc: dict) -> list[int]:
+    """Resolutions L0/dx of the convergence series in doc, ascending."""
+    return sorted({int(r["cells"]) for r in doc.get("convergence", [])})
+
+
+def _conv(doc: dict, m: str, a: float, c0: int, c1: int) -> tuple[float, float] | None:
     rs = {r["cells"]: r["r"] for r in doc.get("convergence", [])
           if r["material"] == m and r["a"] == a}
-    return (rs[20], rs[40]) if 20 in rs and 40 in rs else None
+    return (rs[c0], rs[c1]) if c0 in rs and c1 in rs else None
 
 
 def _per_size(doc: dict, m: str, a: float, cell) -> str:
@@ -64,8 +84,8 @@ def slope_cell(doc: dict, m: str, L0: float) -> str:
     return " / ".join(vals)
 
 
-def conv_cell(doc: dict, m: str, a: float) -> str:
-    c = _conv(doc, m, a)
+def conv_cell(doc: dict, m: str, a: float, c0: int = 20, c1: int = 40) -> str:
+    c = _conv(doc, m, a, c0, c1)
     if c is None:
         return "-"
     ch = c[1] / c[0] - 1.0
@@ -99,6 +119,8 @@ def table(doc: dict, before: dict | None = None, label: str = "before") -> str:
         now = fn(doc, *args)
         return now if before is None else f"{now} [{label}: {fn(before, *args)}]"
 
+    cells = sorted({int(r.get("cells", 20)) for r in doc.get("collapse", [])})
+    at = f", L0/dx = {'/'.join(map(str, cells))}" if cells else ""
     rows = ["| check | NGF | DP | required |", "|---|---|---|---|"]
     rows.append(f"| wide settled layer, 0.45 m x 0.10 m (geostatic start) | "
                 f"{both(layer_cell, 'ngf')} | {both(layer_cell, 'dp')} | "
@@ -107,35 +129,44 @@ def table(doc: dict, before: dict | None = None, label: str = "before") -> str:
                 f"{both(volume_cell, 'ngf')} | {both(volume_cell, 'dp')} | 5e-3; 1e-3 |")
     for a in (0.5, 1.0, 2.0, 4.0):
         lo, hi = collapse_band(a)
-        rows.append(f"| runout r, a = {a:g}, L0 = 0.06 / 0.10 m | {both(runout_cell, 'ngf', a)}"
-                    f" | {both(runout_cell, 'dp', a)} | [{lo:.2f}, {hi:.2f}] |")
+        rows.append(f"| runout r, a = {a:g}, L0 = 0.06 / 0.10 m{at} | "
+                    f"{both(runout_cell, 'ngf', a)} | {both(runout_cell, 'dp', a)} | "
+                    f"[{lo:.2f}, {hi:.2f}] |")
     for a in (2.0, 4.0):
-        rows.append(f"| H_inf/H0, a = {a:g} (a^-0.6 = {a ** -0.6:.3f}), L0 = 0.06 / 0.10 m | "
+        rows.append(f"| H_inf/H0, a = {a:g} (a^-0.6 = {a ** -0.6:.3f}), L0 = 0.06 / 0.10 m{at} | "
                     f"{both(h_cell, 'ngf', a)} | {both(h_cell, 'dp', a)} | within 20 % |")
     for L0 in (0.06, 0.10):
-        rows.append(f"| deposit slope [deg], a = 0.5 / 1 / 2 / 4, L0 = {L0:.2f} m | "
+        rows.append(f"| deposit slope [deg], a = 0.5 / 1 / 2 / 4, L0 = {L0:.2f} m{at} | "
                     f"{both(slope_cell, 'ngf', L0)} | {both(slope_cell, 'dp', L0)} | "
-                    "a <= 1: [theta - 10, theta + 2]; a >= 2: [arctan(0.8 a^0.4 / "
+                    "a <= 1: [theta_flow - 10, theta + 2]; a >= 2: [arctan(0.8 a^0.4 / "
                     "(1 + r_mu(I))), theta + 2] |")
-    for a in (1.0, 2.0):
-        rows.append(f"| convergence L0/dx = 20 -> 40, a = {a:g}, L0 = 0.10 m | "
-                    f"{both(conv_cell, 'ngf', a)} | {both(conv_cell, 'dp', a)} | <= 5 % |")
+    lv = levels(doc)
+    for c0, c1 in zip(lv[:-1], lv[1:]):
+        for a in (1.0, 2.0):
+            rows.append(f"| convergence L0/dx = {c0} -> {c1}, a = {a:g}, L0 = 0.10 m | "
+                        f"{both(conv_cell, 'ngf', a, c0, c1)} | "
+                        f"{both(conv_cell, 'dp', a, c0, c1)} | <= 5 % |")
     return "\n".join(rows)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", required=True, help="validate_sim.py JSON of the default")
-    ap.add_argument("--before", default="", help="validate_sim.py JSON to compare with")
+    ap.add_argument("--json", required=True, action="append",
+                    help="validate_sim.py JSON (repeat to merge)")
+    ap.add_argument("--before", action="append", default=[],
+                    help="validate_sim.py JSON to compare with (repeat to merge)")
     ap.add_argument("--label-before", default="APIC")
     args = ap.parse_args()
-    with open(args.json) as f:
-        doc = json.load(f)
-    before = None
-    if args.before:
-        with open(args.before) as f:
-            before = json.load(f)
+    def load(paths: list[str]) -> dict:
+        docs = []
+        for path in paths:
+            with open(path) as f:
+                docs.append(json.load(f))
+        return merge(docs)
+
+    doc = load(args.json)
+    before = load(args.before) if args.before else None
     print(table(doc, before, args.label_before))
 
 

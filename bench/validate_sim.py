@@ -4,14 +4,18 @@ Runs (CPU, serial, one JSON line per case on stdout as it finishes, then a markd
 1. the wide settled layer (0.45 m x 0.10 m, default spacing) of both materials: time to
    rest (max speed < 1 mm/s for good), max speed after 1 s, surface oscillation after
    0.5 s, J against the occupied volume, NGF J/J_e;
-2. column collapses a in {0.5, 1, 2, 4} x L0 in {0.06, 0.10} m at L0/dx = 20: runout r
-   against [Lube, mu(I)], H_inf/H0 against a^-0.6, deposit slope;
-3. convergence: r at L0/dx = 20 and 40 (L0 = 0.10 m) for a in {1, 2} (--fine adds 80 for
-   a = 1, slow).
+2. column collapses a in {0.5, 1, 2, 4} x L0 in {0.06, 0.10} m at L0/dx = --cells (40, the
+   resolution of the slow sweep in test_physics.py): runout r against [Lube, mu(I)],
+   H_inf/H0 against a^-0.6, deposit slope;
+3. convergence: r at L0/dx = --levels (20, 40, 80; L0 = 0.10 m) for a in {1, 2}.
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/validate_sim.py [--quick]
-       [--json out.json] [--flip-ratio 0]   (--quick: only the layer and the L0 = 0.10 m
-       collapses; --flip-ratio: solver.flip_ratio of every case, default the simulator's)
+       [--json out.json] [--materials ngf,dp] [--cells 40] [--levels 20,40,80]
+       [--flip-ratio 0] [--svd exact]
+(--quick: only the layer and the L0 = 0.10 m collapses; --flip-ratio / --svd:
+solver.flip_ratio / solver.svd of every case, default the simulator's). One process per
+material (--materials ngf, --materials dp) runs the two in parallel; bench/physics_table.py
+merges their JSON files.
 """
 
 import argparse
@@ -21,31 +25,47 @@ import time
 from gran_sim.config import SimConfig
 from gran_sim.ti_backend import ensure_taichi
 from gran_sim.validation import collapse_band, column_collapse, settled_layer
-from gran_sim.version import simulator_version
+from gran_sim.version import host_signature, simulator_version
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--fine", action="store_true", help="also L0/dx = 80 at a = 1")
+    ap.add_argument("--cells", type=int, default=40, help="L0/dx of the collapse sweep")
+    ap.add_argument("--levels", default="20,40,80",
+                    help="L0/dx of the convergence series (comma-separated, '' for none)")
     ap.add_argument("--json", default="", help="write all results to this JSON file")
     ap.add_argument("--materials", default="ngf,dp")
     ap.add_argument("--flip-ratio", type=float, default=None,
                     help="solver.flip_ratio of every case (default: the simulator's, 0.99; "
                          "0: pure APIC)")
+    ap.add_argument("--svd", choices=("taichi", "exact"), default=None,
+                    help="solver.svd of every case (default: the simulator's)")
     args = ap.parse_args()
     ensure_taichi("cpu")
     mats = args.materials.split(",")
-    ov = {} if args.flip_ratio is None else {"solver": {"flip_ratio": args.flip_ratio}}
-    flip = SimConfig.from_dict(ov).solver.flip_ratio
-    out: dict = {"sim_version": simulator_version(), "flip_ratio": flip,
+    solver: dict = {}
+    if args.flip_ratio is not None:
+        solver["flip_ratio"] = args.flip_ratio
+    if args.svd is not None:
+        solver["svd"] = args.svd
+    ov = {"solver": solver} if solver else {}
+    cfg = SimConfig.from_dict(ov)
+    levels = [int(c) for c in args.levels.split(",") if c.strip()]
+    out: dict = {"sim_version": simulator_version(), "flip_ratio": cfg.solver.flip_ratio,
+                 "svd": cfg.solver.svd, "cells": args.cells, "host": host_signature(),
                  "layer": [], "collapse": [],
                  "convergence": []}
 
     def emit(kind: str, row: dict) -> None:
         out[kind].append(row)
         print(json.dumps({"kind": kind, **row}), flush=True)
+        if args.json:  # after every case: an interrupted run keeps what it measured
+            with open(args.json, "w") as f:
+                json.dump(out, f, indent=1)
+
+    swept: dict = {}  # (material, a, L0) -> r of the sweep, reused by the convergence
 
     for m in mats:
         t = time.time()
@@ -63,25 +83,26 @@ def main() -> None:
         for L0 in sizes:
             for a in (0.5, 1.0, 2.0, 4.0):
                 t = time.time()
-                res = column_collapse(m, a, L0, 20, overrides=ov)
+                res = column_collapse(m, a, L0, args.cells, overrides=ov)
+                swept[m, a, L0] = res.r
                 lo, hi = collapse_band(a)
-                emit("collapse", {"material": m, "a": a, "L0": L0, "cells": 20, "r": res.r,
+                emit("collapse", {"material": m, "a": a, "L0": L0, "cells": args.cells,
+                                  "r": res.r, "substeps": res.substeps,
                                   "lube": lo, "mu_i": hi, "h_ratio": res.h_ratio,
                                   "a^-0.6": a ** -0.6, "slope_deg": res.slope_deg,
                                   "rest_time_s": res.rest_time, "wall_s": time.time() - t})
     if not args.quick:
         for m in mats:
             for a in (1.0, 2.0):
-                cells = (20, 40, 80) if (args.fine and a == 1.0) else (20, 40)
                 rs = []
-                for c in cells:
+                for c in levels:
                     t = time.time()
-                    rs.append(column_collapse(m, a, 0.10, c, overrides=ov).r)
+                    if c == args.cells and (m, a, 0.10) in swept:
+                        rs.append(swept[m, a, 0.10])
+                    else:
+                        rs.append(column_collapse(m, a, 0.10, c, overrides=ov).r)
                     emit("convergence", {"material": m, "a": a, "L0": 0.10, "cells": c,
                                          "r": rs[-1], "wall_s": time.time() - t})
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
     print(f"\nsimulator {out['sim_version']}")
     print("| material | a | L0 [m] | r | [Lube, mu(I)] | H_inf/H0 (a^-0.6) | slope [deg] |")
     print("|---|---|---|---|---|---|---|")

@@ -34,6 +34,7 @@ MATERIALS = ("ngf", "dp")
 BLOCK_ALIGN = ("center", "left", "right")
 INITIAL_STRESS = ("geostatic", "zero")
 ARCHS = ("cpu", "cuda", "gpu", "vulkan", "metal")
+SVDS = ("taichi", "exact")  # solver.svd choices (SolverConfig doc)
 
 
 class ConfigError(ValueError):
@@ -305,6 +306,17 @@ class SolverConfig:
     substeps per frame that dissipation shortens a runout at a fixed cell (r(a = 1, DP)
     1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps) and makes it converge slowly (+18-22 %
     from L0/dx = 20 to 40).
+
+    `svd` chooses the 2x2 singular value decomposition of the elastic deformation gradient in
+    the constitutive update. "taichi" (the default, the dataset's and the reference model's)
+    is `ti.svd`, which takes a polar stretch whose off-diagonal is below 1e-5 (absolute) for
+    diagonal and returns its diagonal, so each substep drops an elastic shear stretch below
+    1e-5: an elastic shear strain that grows by less than 1e-5 per substep (shear rates below
+    about 0.2 1/s at the default substep) never builds up, and up to 2 G 1e-5 = 15 Pa of
+    shear stress is lost (gran_sim/test/test_materials.py). "exact" is
+    `gran_sim.materials.svd2d`, exact for every anisotropy; it changes every simulation (the
+    effects on the validation cases are in the README), so it becomes the default only with
+    a regenerated dataset and reference model.
     """
 
     frame_dt: float = 1.0 / 60.0   # time between recorded frames [s]
@@ -316,6 +328,7 @@ class SolverConfig:
     grid_margin: int = 3           # grid cells outside the walls and below the floor
     arch: str = "cpu"              # taichi backend: "cpu" (default) or "cuda"/"gpu"/...
     flip_ratio: float = 0.99       # FLIP share of the G2P velocity update (0: pure APIC)
+    svd: str = "taichi"            # 2x2 SVD of Fe: "taichi" (ti.svd) or "exact" (svd2d)
 
     def __post_init__(self) -> None:
         _check_range("solver.frame_dt", self.frame_dt, 0.0, 1.0, lo_open=True)
@@ -333,6 +346,9 @@ class SolverConfig:
         if self.arch not in ARCHS:
             raise ConfigError(f"solver.arch = {self.arch!r} is not allowed: choose one of "
                               f"{ARCHS}")
+        if self.svd not in SVDS:
+            raise ConfigError(f"solver.svd = {self.svd!r} is not allowed: choose one of "
+                              f"{SVDS}")
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,43 @@ import taichi as ti
 
 
 @ti.func
+def svd2d(F):
+    """Singular value decomposition F = U diag(s) V^T of a 2x2 f64 matrix, exact for any
+    anisotropy: returns (U, S = diag(s1, s2), V), U and V rotations.
+
+    F = R P with R the rotation nearest F (angle of (F00 + F11, F10 - F01)) and P = R^T F
+    symmetric; P = W diag(s) W^T by one Jacobi rotation W (tan of its angle t = b / (tau + w)
+    or b / (tau - w), whichever avoids cancellation, with tau = (P00 - P11) / 2, b = P01,
+    w = sqrt(tau^2 + b^2)); U = R W, V = W. (`ti.svd` of 2x2 matrices takes |P01| < 1e-5 for
+    zero and returns the diagonal of P: a shear stretch below 1e-5 is dropped, so an elastic
+    shear strain that grows by less than 1e-5 per substep never builds up.)
+    """
+    x = F[0, 0] + F[1, 1]
+    y = F[1, 0] - F[0, 1]
+    h = ti.sqrt(x * x + y * y)
+    c, s = ti.cast(1.0, ti.f64), ti.cast(0.0, ti.f64)
+    if h > 0.0:
+        c, s = x / h, y / h
+    R = ti.Matrix([[c, -s], [s, c]], ti.f64)
+    P = R.transpose() @ F
+    tau = 0.5 * (P[0, 0] - P[1, 1])
+    b = 0.5 * (P[0, 1] + P[1, 0])
+    w = ti.sqrt(tau * tau + b * b)
+    t = ti.cast(0.0, ti.f64)
+    if b != 0.0:
+        if tau >= 0.0:
+            t = b / (tau + w)
+        else:
+            t = b / (tau - w)
+    cw = 1.0 / ti.sqrt(1.0 + t * t)
+    sw = t * cw
+    W = ti.Matrix([[cw, -sw], [sw, cw]], ti.f64)
+    s1 = cw * cw * P[0, 0] + 2.0 * cw * sw * b + sw * sw * P[1, 1]
+    s2 = sw * sw * P[0, 0] - 2.0 * cw * sw * b + cw * cw * P[1, 1]
+    return R @ W, ti.Matrix([[s1, 0.0], [0.0, s2]], ti.f64), W
+
+
+@ti.func
 def kirchhoff(e, K: ti.template(), G: ti.template()):
     """Principal Kirchhoff stress [Pa] of principal Hencky strain e."""
     ev = e[0] + e[1] + e[2]

@@ -49,7 +49,7 @@ import numpy as np
 import taichi as ti
 
 from .config import ConfigError, SimConfig, elastic_moduli, substep_plan
-from .materials import dp_project, kirchhoff, mc_plane_project, ngf_update
+from .materials import dp_project, kirchhoff, mc_plane_project, ngf_update, svd2d
 from .ti_backend import ensure_taichi, single_cpu_thread
 
 # Fixed-point grid accumulators (integer atomics: order-independent, hence deterministic).
@@ -260,6 +260,7 @@ class Simulator:
         self.vol0 = sc.particle_volume
         self.mu_w = float(sc.wall_friction)
         self.flip = float(cfg.solver.flip_ratio)
+        self.exact_svd = cfg.solver.svd == "exact"
         # one CPU thread: P2G, grid update and G2P as serial loops (no task dispatch; the P2G
         # with plain, non-atomic integer additions); the fixed-point sums are exact and no
         # other arithmetic changes, so the result is the same bit for bit
@@ -480,7 +481,12 @@ class Simulator:
             Fe = dF @ self.Fe[b, p]
             J = self.J[b, p] * dF.determinant()
             self.J[b, p] = J
-            U, sig, V = ti.svd(Fe, ti.f64)
+            U, sig, V = ti.Matrix.zero(ti.f64, 2, 2), ti.Matrix.zero(ti.f64, 2, 2), \
+                ti.Matrix.zero(ti.f64, 2, 2)
+            if ti.static(self.exact_svd):
+                U, sig, V = svd2d(Fe)
+            else:
+                U, sig, V = ti.svd(Fe, ti.f64)
             e = ti.Vector([ti.log(ti.max(sig[0, 0], 1e-3)), ti.log(ti.max(sig[1, 1], 1e-3)),
                            ti.log(self.fe33[b, p])])
             e_new = e

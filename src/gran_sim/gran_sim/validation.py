@@ -66,15 +66,34 @@ def static_angle_deg(cfg: SimConfig) -> float:
             else cfg.dp.friction_angle_deg)
 
 
+def flow_angle_deg(cfg: SimConfig) -> float:
+    """Friction angle of steady plane-strain shear flow [deg]: arctan(tau / sigma_n) on the
+    shear plane when the material flows at a vanishing rate.
+
+    NGF: arctan(mu_s) (|dev tau| / p -> mu_s as I -> 0; in simple shear with s_zz = p,
+    |dev tau| = tau). Drucker-Prager: the flow rule is deviatoric and coaxial, so in steady
+    simple shear the principal axes lie at 45 deg to the shear plane, sigma_n = p and
+    tau = tau_bar: tau / sigma_n = 3 alpha / sqrt(2), i.e. sin(phi) for the "plane_strain"
+    cone (29.8 deg for phi = 35 deg; Mohr-Coulomb's static limit phi holds only for stress
+    states at rest, non-coaxial with any flow).
+    """
+    if cfg.material == "ngf":
+        return math.degrees(math.atan(cfg.ngf.mu_s))
+    return math.degrees(math.atan(3.0 * cfg.dp.alpha / math.sqrt(2.0)))
+
+
 def slope_band(material: str, a: float) -> tuple[float, float]:
     """(lower, upper) deposit slope [deg] accepted for a collapse of aspect ratio a of the
-    default `material`: at most theta + 2 (a flow-arrested deposit lies below the static
-    angle); for a <= 1 at least theta - 10 (the failed wedge rests near theta); for a >= 2
-    at least arctan(0.8 a^0.4 / (1 + r_mu(I)(a))) (the spread deposit's H_inf / L_inf)."""
-    theta = static_angle_deg(SimConfig(material=material))
-    lo = (theta - 10.0 if a <= 1.0
+    default `material`: at most theta + 2 with theta the static angle (a flow-arrested
+    deposit lies below it); for a <= 1 at least theta_flow - 10 with theta_flow the angle
+    of steady shear flow (`flow_angle_deg`; the failed wedge comes to rest when its slope
+    falls below the angle at which it can flow: NGF theta_flow = theta = 35 deg, DP 29.8
+    deg); for a >= 2 at least arctan(0.8 a^0.4 / (1 + r_mu(I)(a))) (the spread deposit's
+    H_inf / L_inf)."""
+    cfg = SimConfig(material=material)
+    lo = (flow_angle_deg(cfg) - 10.0 if a <= 1.0
           else math.degrees(math.atan(0.8 * a ** 0.4 / (1.0 + mu_i_runout(a)))))
-    return lo, theta + 2.0
+    return lo, static_angle_deg(cfg) + 2.0
 
 
 def deposit_slope(pos: np.ndarray, x_lo: float, x_hi: float, dx: float) -> float:

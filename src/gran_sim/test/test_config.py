@@ -114,6 +114,17 @@ def test_flip_ratio_option():
         SimConfig.from_dict(dict(solver=dict(flip_ratio="apic")))
 
 
+def test_svd_option():
+    """solver.svd: default "taichi" (the dataset's), "exact" accepted and kept through
+    to_dict/from_dict, anything else names itself and the choices."""
+    assert SimConfig().solver.svd == "taichi"
+    cfg = SimConfig.from_dict(dict(solver=dict(svd="exact")))
+    assert SimConfig.from_dict(cfg.to_dict()).solver.svd == "exact"
+    with pytest.raises(ConfigError, match=r"solver.svd = 'jacobi' is not allowed: choose one "
+                                          r"of \('taichi', 'exact'\)"):
+        SimConfig.from_dict(dict(solver=dict(svd="jacobi")))
+
+
 def test_dp_cone_match():
     plane = DPMaterial()
     klar = DPMaterial(cone="klar3d")
