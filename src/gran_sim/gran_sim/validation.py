@@ -12,6 +12,8 @@ physics table and bench/validate_sim.py).
 - `volume_ratio_estimate`: the volume the particles occupy, from a B-spline density.
 - `sliding_friction`: a thin block dragged over the floor by a box acceleration above the
   friction limit; returns the effective floor friction coefficient (known answer mu_w).
+- `held_layer_drift`: a layer held at a box acceleration below its friction limit; returns
+  how far it creeps (known answer: it rests in the box).
 """
 
 from __future__ import annotations
@@ -177,6 +179,38 @@ def sliding_friction(material: str, dx: float, thickness: float, accel_g: float 
     t = frames * cfg.solver.frame_dt
     v = float(frame.velocities[:, 0].mean())
     return (a + v / t) / g
+
+
+def held_layer_drift(material: str, svd: str, accel_g: float = 0.15, seed: int = 0,
+                     overrides: dict[str, dict[str, Any]] | None = None
+                     ) -> tuple[float, float]:
+    """Creep of sand held at a constant box acceleration below its friction limit [m].
+
+    A 0.20 m x 0.05 m layer filling a 0.20 m box (800 particles, geostatic start) rests for
+    0.5 s, is held at accel_g * g for 0.5 s and then measured over the next 1.5 s: returns
+    (mean x drift of the top 20 % of the particles in the middle half, max |drift| of any
+    particle). Known answer: 0 (elastic equilibrium at rest in the box). svd: solver.svd.
+    """
+    d: dict[str, Any] = {"material": material, "solver": {"svd": svd}, "scene": {
+        "box_width": 0.2, "block_width": 0.2, "block_height": 0.05, "wall_height": 0.08,
+        "n_particles": 800}}
+    for key, vals in (overrides or {}).items():
+        d.setdefault(key, {}).update(vals)
+    cfg = SimConfig.from_dict(d)
+    from .solver import Simulator
+    sim = Simulator(cfg)
+    sim.reset(seed, initial_stress="geostatic")
+    for _ in range(30):
+        sim.step(0.0)
+    a = accel_g * cfg.scene.gravity
+    for _ in range(30):
+        frame = sim.step(a)
+    p0 = frame.positions.copy()
+    for _ in range(90):
+        frame = sim.step(a)
+    dp = frame.positions - p0
+    top = (p0[:, 1] > np.quantile(p0[:, 1], 0.8)) & (np.abs(p0[:, 0]) < 0.05)
+    return float(dp[top, 0].mean()), float(np.abs(dp).max())
 
 
 def volume_ratio_estimate(pos: np.ndarray, dx: float, vol0: float) -> np.ndarray:

@@ -50,6 +50,7 @@ from gran_sim.solver import Simulator, block_positions
 from gran_sim.validation import (
     collapse_band,
     column_collapse,
+    held_layer_drift,
     settled_layer,
     sliding_friction,
     slope_band,
@@ -250,28 +251,6 @@ def test_box_acceleration_friction_limit(material):
         f"failed slope {-failed:.1f} deg, quasi-static prediction {expected:.1f} deg")
 
 
-def _held_layer_drift(material: str, svd: str) -> tuple[float, float]:
-    """(mean x drift of the top 20 % of the middle half, max |drift| of any particle) [m]
-    of a 0.20 m x 0.05 m layer (800 particles, geostatic start, 0.5 s at rest) held at a
-    box acceleration of 0.15 g for 0.5 s and then measured over the next 1.5 s."""
-    cfg = SimConfig.from_dict(dict(material=material, solver=dict(svd=svd), scene=dict(
-        box_width=0.2, block_width=0.2, block_height=0.05, wall_height=0.08,
-        n_particles=800)))
-    sim = Simulator(cfg)
-    sim.reset(0, initial_stress="geostatic")
-    for _ in range(30):
-        sim.step(0.0)
-    a = 0.15 * cfg.scene.gravity
-    for _ in range(30):
-        f = sim.step(a)
-    p0 = f.positions.copy()
-    for _ in range(90):
-        f = sim.step(a)
-    d = f.positions - p0
-    top = (p0[:, 1] > np.quantile(p0[:, 1], 0.8)) & (np.abs(p0[:, 0]) < 0.05)
-    return float(d[top, 0].mean()), float(np.abs(d).max())
-
-
 @pytest.mark.parametrize("material", ["ngf", "dp"])
 def test_held_layer_rests_in_the_box_with_the_exact_svd(material):
     """Known answer: sand held at a constant box acceleration below its friction limit
@@ -280,12 +259,12 @@ def test_held_layer_rests_in_the_box_with_the_exact_svd(material):
     1e-4 mm DP; any particle < 0.01 mm). With "taichi" (ti.svd drops shear stretches below
     1e-5, the 15 Pa near the surface that hold it) it creeps downstream: NGF 0.37 mm mean,
     0.94 mm max; DP 0.03 / 0.33 mm (24 Dec)."""
-    mean, worst = _held_layer_drift(material, "exact")
+    mean, worst = held_layer_drift(material, "exact")
     assert abs(mean) < 1e-6 and worst < 2e-5, (
         f"{material}, exact SVD: top layer drift {mean * 1e3:.4f} mm, any particle "
         f"{worst * 1e3:.4f} mm in 1.5 s at 0.15 g")
     if material == "ngf":
-        mean_ti, worst_ti = _held_layer_drift(material, "taichi")
+        mean_ti, worst_ti = held_layer_drift(material, "taichi")
         assert mean_ti < -1e-4, (
             f"ti.svd no longer makes the held NGF layer creep (mean drift "
             f"{mean_ti * 1e3:.4f} mm, max {worst_ti * 1e3:.4f} mm): revisit solver.svd")
