@@ -33,10 +33,11 @@ def _collapse(doc: dict, m: str, a: float, L0: float) -> dict | None:
 
 def merge(docs: list[dict]) -> dict:
     """One document of several validate_sim.py JSON files (their case lists joined)."""
-    out: dict = {"layer": [], "collapse": [], "convergence": []}
+    lists = ("layer", "collapse", "convergence")
+    out: dict = {key: [] for key in lists}
     for d in docs:
         for key, val in d.items():
-            if key in out:
+            if key in lists:
                 out[key] += val
             else:
                 out.setdefault(key, val)

@@ -41,3 +41,27 @@ def test_out_of_band_values_are_bold():
     assert mod.conv_cell(doc, "dp", 2.0) == "**4.000 -> 4.300 (+7.5 %)**"
     # NGF theta = arctan(0.7) = 35.0 deg: a = 1 accepts [25.0, 37.0] deg
     assert mod.slope_cell(doc, "ngf", 0.06).startswith("- / **20.0** / -")
+    # DP: theta = phi = 35 deg, theta_flow = arctan(sin 35 deg) = 29.8 deg: a = 1 accepts
+    # [19.8, 37.0] deg
+    dp = [{**row, "material": "dp", "a": 1.0, "slope_deg": s, "L0": L0}
+          for s, L0 in ((20.0, 0.06), (19.5, 0.10))]
+    doc_dp = {"collapse": dp}
+    assert mod.slope_cell(doc_dp, "dp", 0.06) == "- / 20.0 / - / -"
+    assert mod.slope_cell(doc_dp, "dp", 0.10) == "- / **19.5** / - / -"
+
+
+def test_merged_files_and_convergence_series():
+    """Per-material JSON files merge into one table; a series 20 / 40 / 80 gives the rows
+    20 -> 40 and 40 -> 80."""
+    mod = _module()
+    conv = [{"material": m, "a": a, "cells": c, "r": r}
+            for m in ("ngf", "dp") for a in (1.0, 2.0)
+            for c, r in ((20, 1.0), (40, 1.02), (80, 1.10))]
+    ngf = {"convergence": [c for c in conv if c["material"] == "ngf"], "svd": "exact"}
+    dp = {"convergence": [c for c in conv if c["material"] == "dp"], "svd": "exact"}
+    doc = mod.merge([ngf, dp])
+    assert mod.levels(doc) == [20, 40, 80] and doc["svd"] == "exact"
+    table = mod.table(doc)
+    row = "| convergence L0/dx = 20 -> 40, a = 1, L0 = 0.10 m | 1.000 -> 1.020 (+2.0 %) |"
+    assert row in table
+    assert "**1.020 -> 1.100 (+7.8 %)**" in table
