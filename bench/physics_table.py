@@ -118,7 +118,8 @@ def table(doc: dict, before: dict | None = None, label: str = "before") -> str:
     """Markdown table: one row per check, the default's result first, then --before's."""
     def both(fn, *args) -> str:
         now = fn(doc, *args)
-        return now if before is None else f"{now} [{label}: {fn(before, *args)}]"
+        then = None if before is None else fn(before, *args)
+        return now if then in (None, "-") else f"{now} [{label}: {then}]"
 
     cells = sorted({int(r.get("cells", 20)) for r in doc.get("collapse", [])})
     at = f", L0/dx = {'/'.join(map(str, cells))}" if cells else ""

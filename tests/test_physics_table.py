@@ -30,6 +30,26 @@ def test_readme_physics_table_matches_the_committed_results():
     assert doc["flip_ratio"] == 0.99 and before.get("flip_ratio", 0.0) == 0.0  # APIC
 
 
+def test_readme_exact_svd_table_matches_the_committed_results():
+    mod = _module()
+    res = ROOT / "bench" / "results"
+
+    def load(*names):
+        return mod.merge([json.loads((res / n).read_text()) for n in names])
+
+    doc = load("validate_sim_exact_ngf.json", "validate_sim_exact_dp.json")
+    before = load("validate_sim_exact20_ngf.json", "validate_sim_exact20_dp.json")
+    table = mod.table(doc, before, "L0/dx = 20")
+    assert table in (ROOT / "README.md").read_text(), (
+        "README exact-SVD physics table differs from `python bench/physics_table.py --json "
+        "bench/results/validate_sim_exact_ngf.json --json bench/results/validate_sim_exact_dp"
+        ".json --before bench/results/validate_sim_exact20_ngf.json --before "
+        "bench/results/validate_sim_exact20_dp.json --label-before 'L0/dx = 20'`")
+    assert doc["svd"] == "exact" and before["svd"] == "exact"
+    assert {r["cells"] for r in doc["collapse"]} == {40}
+    assert {r["cells"] for r in before["collapse"]} == {20}
+
+
 def test_out_of_band_values_are_bold():
     mod = _module()
     row = {"material": "ngf", "L0": 0.06, "lube": 1.2, "mu_i": 2.2, "h_ratio": 1.0,

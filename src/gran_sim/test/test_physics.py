@@ -57,10 +57,11 @@ from gran_sim.validation import (
 )
 
 
-def _check_collapse(material: str, a: float, L0: float, cells: int = 20):
-    res = column_collapse(material, a, L0, cells)
+def _check_collapse(material: str, a: float, L0: float, cells: int = 20,
+                    overrides: dict | None = None):
+    res = column_collapse(material, a, L0, cells, overrides=overrides)
     lo, hi = collapse_band(a)
-    tag = f"{material} a={a} L0={L0} dx=L0/{cells}"
+    tag = f"{material} a={a} L0={L0} dx=L0/{cells}{' ' + str(overrides) if overrides else ''}"
     assert lo <= res.r <= hi, f"{tag}: runout r = {res.r:.3f} not in [{lo:.2f}, {hi:.2f}]"
     if a >= 2.0:
         ref = a ** -0.6
@@ -102,6 +103,29 @@ def test_column_collapse_sweep(material, a, L0):
     _check_collapse(material, a, L0)
 
 
+# The exact 2x2 SVD (solver.svd = "exact", not yet the default: README "The 2x2 SVD"), swept
+# at L0/dx = 40, where the runout of both materials changes by <= 5 % to L0/dx = 80 except
+# NGF a = 1 (test_column_collapse_convergence_exact_svd)
+# (`bench/validate_sim.py --svd exact --cells 40 --materials M --json
+# bench/results/validate_sim_exact_M.json`, 24 Dec). Out: NGF runs out 2-2.5 % short of
+# Lube's line at a = 0.5 (L0 = 0.06 m) and a = 2; every DP case is inside.
+EXACT = {"solver": {"svd": "exact"}}
+KNOWN_OUT_EXACT = {
+    ("ngf", 0.5, 0.06): "r = 0.587 below Lube's 0.60",
+    ("ngf", 2.0, 0.06): "r = 2.966 below Lube's 3.016",
+    ("ngf", 2.0, 0.10): "r = 2.956 below Lube's 3.016",
+}
+SWEEP_EXACT = [pytest.param(m, a, L0, marks=pytest.mark.xfail(
+    strict=True, reason=KNOWN_OUT_EXACT[m, a, L0])) if (m, a, L0) in KNOWN_OUT_EXACT
+    else (m, a, L0) for m in ("ngf", "dp") for a in (0.5, 1.0, 2.0, 4.0) for L0 in (0.06, 0.10)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material,a,L0", SWEEP_EXACT)
+def test_column_collapse_sweep_exact_svd(material, a, L0):
+    _check_collapse(material, a, L0, 40, overrides=EXACT)
+
+
 # NGF a = 2 sits at the 5 % line, on one side or the other by the host's rounding: the
 # collapse amplifies the last bits (bitwise reproducible per host kind, see
 # gran_sim.version.host_signature), so r(L0/20) came out 3.106 on the hosts of 15 Dec
@@ -129,6 +153,29 @@ def test_column_collapse_convergence(material, a):
     assert abs(r2 / r1 - 1.0) <= 0.05, (
         f"{material} a={a}: r(L0/20) = {r1:.3f}, r(L0/40) = {r2:.3f}, "
         f"change {r2 / r1 - 1:+.1%}")
+
+
+# exact SVD, L0 = 0.10 m, per halving (bench/results/validate_sim_exact_M.json, 24 Dec)
+KNOWN_UNCONVERGED_EXACT = {
+    ("ngf", 1.0, 40): "r 1.447 -> 1.340 (-7.4 %) from L0/40 to L0/80",
+    ("ngf", 2.0, 20): "r 3.119 -> 2.956 (-5.2 %) from L0/20 to L0/40",
+}
+CONVERGENCE_EXACT = [pytest.param(m, a, c, marks=pytest.mark.xfail(
+    strict=True, reason=KNOWN_UNCONVERGED_EXACT[m, a, c]))
+    if (m, a, c) in KNOWN_UNCONVERGED_EXACT else (m, a, c)
+    for m in ("ngf", "dp") for a in (1.0, 2.0) for c in (20, 40)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material,a,cells", CONVERGENCE_EXACT)
+def test_column_collapse_convergence_exact_svd(material, a, cells):
+    """With solver.svd = "exact" the runout changes by <= 5 % from L0/dx = cells to 2 cells
+    (L0/80 takes 4-15 min a case here)."""
+    r1 = column_collapse(material, a, 0.10, cells, overrides=EXACT).r
+    r2 = column_collapse(material, a, 0.10, 2 * cells, overrides=EXACT).r
+    assert abs(r2 / r1 - 1.0) <= 0.05, (
+        f"{material} a={a} exact SVD: r(L0/{cells}) = {r1:.3f}, r(L0/{2 * cells}) = "
+        f"{r2:.3f}, change {r2 / r1 - 1:+.1%}")
 
 
 @pytest.mark.slow
