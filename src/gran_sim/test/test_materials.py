@@ -138,7 +138,8 @@ def test_dp_simple_shear_flows_at_sin_phi():
     the plastic flow is deviatoric and coaxial, so in steady simple shear the principal
     stress axes lie at 45 deg to the shear plane and the stress ratio on that plane is
     tau_xy / sigma_yy = t / p = sin(phi) (0.574 for 35 deg: a flow angle of 29.8 deg), not
-    Mohr-Coulomb's static tan(phi) (0.700). Sheared to gamma = 0.05, 25x the yield strain."""
+    Mohr-Coulomb's static tan(phi) (0.700). Sheared to gamma = 0.05, 17x the yield strain
+    tau / G = 2.9e-3; measured 0.5726 (-0.16 %), sigma_xx / sigma_yy - 1 = -0.33 %."""
     from gran_sim.validation import flow_angle_deg
 
     tau = _dp_simple_shear(35.0, -1e-3, 1e-5, 5000)
