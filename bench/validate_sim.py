@@ -22,7 +22,7 @@ import argparse
 import json
 import time
 
-from gran_sim.config import SimConfig
+from gran_sim.config import SVDS, SimConfig
 from gran_sim.ti_backend import ensure_taichi
 from gran_sim.validation import collapse_band, column_collapse, settled_layer
 from gran_sim.version import host_signature, simulator_version
@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument("--flip-ratio", type=float, default=None,
                     help="solver.flip_ratio of every case (default: the simulator's, 0.99; "
                          "0: pure APIC)")
-    ap.add_argument("--svd", choices=("taichi", "exact"), default=None,
+    ap.add_argument("--svd", choices=SVDS, default=None,
                     help="solver.svd of every case (default: the simulator's)")
     args = ap.parse_args()
     ensure_taichi("cpu")

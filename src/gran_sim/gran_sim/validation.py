@@ -30,6 +30,14 @@ from .config import SimConfig
 TRANSITION_A = 1.8  # aspect ratio of the regime change of both runout laws (Lube et al.)
 
 
+def _config(base: dict[str, Any], overrides: dict[str, dict[str, Any]] | None) -> SimConfig:
+    """SimConfig of a validation scene: `base` sections updated by `overrides` (e.g.
+    {"solver": {"svd": "exact"}}), key by key within each section."""
+    for key, vals in (overrides or {}).items():
+        base.setdefault(key, {}).update(vals)
+    return SimConfig.from_dict(base)
+
+
 def lube_runout(a: float) -> float:
     """Lube et al. 2005 (sands): r = 1.2 a for a < 1.8, 1.9 a^(2/3) above [-]."""
     return 1.2 * a if a < TRANSITION_A else 1.9 * a ** (2.0 / 3.0)
@@ -129,9 +137,7 @@ def column_collapse(material: str, a: float, L0: float, cells: int = 20,
     d: dict[str, Any] = {"material": material, "scene": {
         "box_width": width, "block_width": L0, "block_height": a * L0, "block_align": "left",
         "n_particles": n, "wall_height": a * L0 + 6.0 * dx}}
-    for key, vals in (overrides or {}).items():
-        d.setdefault(key, {}).update(vals)
-    cfg = SimConfig.from_dict(d)
+    cfg = _config(d, overrides)
     from .solver import Simulator  # taichi only when a simulation runs
     sim = Simulator(cfg)
     frame = sim.reset(seed, initial_stress="zero")
@@ -194,9 +200,7 @@ def held_layer_drift(material: str, svd: str, accel_g: float = 0.15, seed: int =
     d: dict[str, Any] = {"material": material, "solver": {"svd": svd}, "scene": {
         "box_width": 0.2, "block_width": 0.2, "block_height": 0.05, "wall_height": 0.08,
         "n_particles": 800}}
-    for key, vals in (overrides or {}).items():
-        d.setdefault(key, {}).update(vals)
-    cfg = SimConfig.from_dict(d)
+    cfg = _config(d, overrides)
     from .solver import Simulator
     sim = Simulator(cfg)
     sim.reset(seed, initial_stress="geostatic")
@@ -280,9 +284,7 @@ def settled_layer(material: str, width: float = 0.45, height: float = 0.10,
     d: dict[str, Any] = {"material": material, "scene": {
         "box_width": width, "block_width": width, "block_height": height,
         "wall_height": height + 0.05, "n_particles": n}}
-    for key, vals in (overrides or {}).items():
-        d.setdefault(key, {}).update(vals)
-    cfg = SimConfig.from_dict(d)
+    cfg = _config(d, overrides)
     from .solver import Simulator
     sim = Simulator(cfg)
     frame = sim.reset(seed)
