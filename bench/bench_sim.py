@@ -13,9 +13,12 @@ Both run in this one process on the same Taichi backend (CPU by default):
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/bench_sim.py [--arch cpu]
        [--batch 16] [--frames 96] [--rounds 3] [--quick] [--apic] [--parallel]
+       [--taichi-svd]
        (--apic: each solver case also with the pure APIC transfer, flip_ratio = 0, to show
        the cost of the default FLIP blend; --parallel: also with the parallel loops and
-       atomic P2G of a multi-threaded run, the solver before the serial one-thread loops)
+       atomic P2G of a multi-threaded run, the solver before the serial one-thread loops;
+       --taichi-svd: also with solver.svd = "taichi", ti.svd, to show the cost of the
+       default exact 2x2 SVD)
 """
 
 import argparse
@@ -147,7 +150,8 @@ def _solver_timer(cfg: SimConfig, batch: int = 1,
 
 # variant case -> (its label, the name of the default-over-variant ratio)
 VARIANTS = {"APIC": ("APIC (flip_ratio 0)", "default / APIC"),
-            "parallel": ("parallel loops (atomic P2G)", "serial / parallel")}
+            "parallel": ("parallel loops (atomic P2G)", "serial / parallel"),
+            "taichi-svd": ("ti.svd (solver.svd taichi)", "default / ti.svd")}
 
 
 def main() -> None:
@@ -162,6 +166,8 @@ def main() -> None:
                     help="also time each case with the pure APIC transfer (flip_ratio = 0)")
     ap.add_argument("--parallel", action="store_true",
                     help="also time each default case with the parallel loops (atomic P2G)")
+    ap.add_argument("--taichi-svd", action="store_true",
+                    help="also time each case with solver.svd = 'taichi' (ti.svd)")
     args = ap.parse_args()
     if args.rounds < 1:
         raise SystemExit(f"--rounds {args.rounds} is not allowed: must be >= 1")
@@ -180,6 +186,10 @@ def main() -> None:
                 cases[mat + " APIC"] = _solver_timer(SimConfig.from_dict(
                     {"material": mat, "scene": {"n_particles": n},
                      "solver": {"flip_ratio": 0.0}}))
+            if args.taichi_svd:  # the same solver with ti.svd (the simulator before)
+                cases[mat + " taichi-svd"] = _solver_timer(SimConfig.from_dict(
+                    {"material": mat, "scene": {"n_particles": n},
+                     "solver": {"svd": "taichi"}}))
         ref_timer = _reference_timer(n)
         ref_rates: list[float] = []
         rates: dict[str, list[float]] = {k: [] for k in cases}

@@ -1,5 +1,5 @@
 """The README physics table is generated from the committed validation results
-(bench/physics_table.py over bench/results/validate_sim.json and validate_sim_apic.json):
+(bench/physics_table.py over the bench/results/validate_sim*.json files):
 it fails when the README and the JSON files disagree, and the generator marks exactly the
 out-of-band values (known answers on a hand-made row)."""
 from __future__ import annotations
@@ -18,30 +18,34 @@ def _module():
     return mod
 
 
-def test_readme_physics_table_matches_the_committed_results():
-    mod = _module()
+def _load(mod, *names):
     res = ROOT / "bench" / "results"
-    doc = json.loads((res / "validate_sim.json").read_text())
-    before = json.loads((res / "validate_sim_apic.json").read_text())
-    table = mod.table(doc, before, "APIC")
+    return mod.merge([json.loads((res / n).read_text()) for n in names])
+
+
+def test_readme_physics_table_matches_the_committed_results():
+    """The default's table: the exact SVD at L0/dx = 20, ti.svd (the simulator before) in
+    brackets."""
+    mod = _module()
+    doc = _load(mod, "validate_sim_exact20_ngf.json", "validate_sim_exact20_dp.json")
+    before = _load(mod, "validate_sim.json")
+    table = mod.table(doc, before, "ti.svd")
     assert table in (ROOT / "README.md").read_text(), (
         "README physics table differs from `python bench/physics_table.py --json "
-        "bench/results/validate_sim.json --before bench/results/validate_sim_apic.json`")
-    assert doc["flip_ratio"] == 0.99 and before.get("flip_ratio", 0.0) == 0.0  # APIC
+        "bench/results/validate_sim_exact20_ngf.json --json bench/results/validate_sim_exact20"
+        "_dp.json --before bench/results/validate_sim.json --label-before ti.svd`")
+    assert doc["svd"] == "exact" and before.get("svd", "taichi") == "taichi"
+    assert doc["flip_ratio"] == before["flip_ratio"] == 0.99
+    assert {r["cells"] for r in doc["collapse"]} == {20}
 
 
-def test_readme_exact_svd_table_matches_the_committed_results():
+def test_readme_40_cell_table_matches_the_committed_results():
     mod = _module()
-    res = ROOT / "bench" / "results"
-
-    def load(*names):
-        return mod.merge([json.loads((res / n).read_text()) for n in names])
-
-    doc = load("validate_sim_exact_ngf.json", "validate_sim_exact_dp.json")
-    before = load("validate_sim_exact20_ngf.json", "validate_sim_exact20_dp.json")
+    doc = _load(mod, "validate_sim_exact_ngf.json", "validate_sim_exact_dp.json")
+    before = _load(mod, "validate_sim_exact20_ngf.json", "validate_sim_exact20_dp.json")
     table = mod.table(doc, before, "L0/dx = 20")
     assert table in (ROOT / "README.md").read_text(), (
-        "README exact-SVD physics table differs from `python bench/physics_table.py --json "
+        "README L0/dx = 40 physics table differs from `python bench/physics_table.py --json "
         "bench/results/validate_sim_exact_ngf.json --json bench/results/validate_sim_exact_dp"
         ".json --before bench/results/validate_sim_exact20_ngf.json --before "
         "bench/results/validate_sim_exact20_dp.json --label-before 'L0/dx = 20'`")

@@ -308,15 +308,15 @@ class SolverConfig:
     from L0/dx = 20 to 40).
 
     `svd` chooses the 2x2 singular value decomposition of the elastic deformation gradient in
-    the constitutive update. "taichi" (the default, the dataset's and the reference model's)
-    is `ti.svd`, which takes a polar stretch whose off-diagonal is below 1e-5 (absolute) for
-    diagonal and returns its diagonal, so each substep drops an elastic shear stretch below
-    1e-5: an elastic shear strain that grows by less than 1e-5 per substep (shear rates below
-    about 0.2 1/s at the default substep) never builds up, and up to 2 G 1e-5 = 15 Pa of
-    shear stress is lost (gran_sim/test/test_materials.py). "exact" is
-    `gran_sim.materials.svd2d`, exact for every anisotropy; it changes every simulation (the
-    effects on the validation cases are in the README), so it becomes the default only with
-    a regenerated dataset and reference model.
+    the constitutive update. "exact" (the default, the dataset's and the reference model's,
+    from gran_sim-1156e80d8924 on) is `gran_sim.materials.svd2d`, exact for every anisotropy.
+    "taichi" is `ti.svd`, the simulator before (gran_sim-470bb3655d6c): it takes a polar
+    stretch whose off-diagonal is below 1e-5 (absolute) for diagonal and returns its
+    diagonal, so each substep drops an elastic shear stretch below 1e-5: an elastic shear
+    strain that grows by less than 1e-5 per substep (shear rates below about 0.2 1/s at the
+    default substep) never builds up, up to 2 G 1e-5 = 15 Pa of shear stress is lost
+    (gran_sim/test/test_materials.py), and sand held below its friction limit creeps
+    (bench/svd_effect.py; the README's "The 2x2 SVD").
     """
 
     frame_dt: float = 1.0 / 60.0   # time between recorded frames [s]
@@ -328,7 +328,7 @@ class SolverConfig:
     grid_margin: int = 3           # grid cells outside the walls and below the floor
     arch: str = "cpu"              # taichi backend: "cpu" (default) or "cuda"/"gpu"/...
     flip_ratio: float = 0.99       # FLIP share of the G2P velocity update (0: pure APIC)
-    svd: str = "taichi"            # 2x2 SVD of Fe: "taichi" (ti.svd) or "exact" (svd2d)
+    svd: str = "exact"             # 2x2 SVD of Fe: "exact" (svd2d) or "taichi" (ti.svd)
 
     def __post_init__(self) -> None:
         _check_range("solver.frame_dt", self.frame_dt, 0.0, 1.0, lo_open=True)

@@ -24,11 +24,10 @@ SIM_MODULES = ("solver.py", "materials.py", "config.py")
 # committed preset targets, made by that code, from their own motion and requires equality.
 COMPATIBLE_VERSIONS: dict[str, str] = {
     # (gran_sim-d08de9fa2f5c and gran_sim-656a2234978b, pure APIC by default, made the data
-    # of the models before the FLIP blend; the blend changes every simulation: not listed)
-    "gran_sim-470bb3655d6c": "the FLIP blend 0.99 with a parallel P2G; the P2G now runs as "
-                             "a serial loop of plain integer additions on one CPU thread "
-                             "(exact fixed-point sums: the same bits; test_solver.py and "
-                             "tests/test_sim_compat.py check it)",
+    # of the models before the FLIP blend; the blend changes every simulation: not listed.
+    # gran_sim-470bb3655d6c and gran_sim-5f1b16b370f9, the FLIP blend with ti.svd by
+    # default, made the data of the model before the exact SVD; the exact SVD changes every
+    # simulation: not listed. Their simulations are solver.svd = "taichi" here.)
 }
 
 

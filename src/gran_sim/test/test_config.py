@@ -115,11 +115,11 @@ def test_flip_ratio_option():
 
 
 def test_svd_option():
-    """solver.svd: default "taichi" (the dataset's), "exact" accepted and kept through
+    """solver.svd: default "exact" (the dataset's), "taichi" accepted and kept through
     to_dict/from_dict, anything else names itself and the choices."""
-    assert SimConfig().solver.svd == "taichi"
-    cfg = SimConfig.from_dict(dict(solver=dict(svd="exact")))
-    assert SimConfig.from_dict(cfg.to_dict()).solver.svd == "exact"
+    assert SimConfig().solver.svd == "exact"
+    cfg = SimConfig.from_dict(dict(solver=dict(svd="taichi")))
+    assert SimConfig.from_dict(cfg.to_dict()).solver.svd == "taichi"
     with pytest.raises(ConfigError, match=r"solver.svd = 'jacobi' is not allowed: choose one "
                                           r"of \('taichi', 'exact'\)"):
         SimConfig.from_dict(dict(solver=dict(svd="jacobi")))

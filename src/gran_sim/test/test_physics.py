@@ -78,23 +78,23 @@ def test_column_collapse_band(material, a):
     _check_collapse(material, a, 0.10)
 
 
-# Cases outside the bands on this simulator (`bench/validate_sim.py --json
-# bench/results/validate_sim.json`, 21 Dec, default blend solver.flip_ratio = 0.99): strict
-# xfail, so a fix turns them into failures until the entry is removed. With pure APIC (the
-# simulator before, flip_ratio = 0) 8 cases were out: also DP a = 0.5 (r = 0.52 / 0.55) and
-# NGF a = 1 at L0 = 0.06 m (r = 1.15). The DP a = 1 deposit slopes (24.1 deg at both sizes)
-# were out of the band theta - 10 = 25 deg before its lower bound took DP's flow angle
-# (29.8 deg, so 19.8 deg), and are inside it now.
+# Cases outside the bands on this simulator at L0/dx = 20 (default: the exact 2x2 SVD,
+# solver.svd = "exact", and the FLIP blend 0.99; `bench/validate_sim.py --svd exact --cells 20
+# --levels 20 --materials M --json bench/results/validate_sim_exact20_M.json`, 24 Dec): strict
+# xfail, so a fix turns them into failures until the entry is removed. DP a = 4 at
+# L0 = 0.10 m is inside by a hair (H_inf/H0 19.96 % below a^-0.6). With ti.svd (the
+# simulator before, solver.svd = "taichi") 4 cases were out (bench/results/validate_sim.json):
+# NGF a = 0.5 (r = 0.53 / 0.54) and DP a = 4 (H_inf/H0 20.7 / 22.0 % low); with pure APIC
+# 8 (bench/results/validate_sim_apic.json).
 KNOWN_OUT = {
-    ("ngf", 0.5, 0.06): "r = 0.53 below Lube's 0.60",
-    ("ngf", 0.5, 0.10): "r = 0.54 below Lube's 0.60",
-    ("dp", 4.0, 0.06): "H_inf/H0 = 0.345, 20.7 % below a^-0.6 = 0.435",
-    ("dp", 4.0, 0.10): "H_inf/H0 = 0.340, 22.0 % below a^-0.6 = 0.435",
+    ("ngf", 0.5, 0.06): "r = 0.527 below Lube's 0.60",
+    ("ngf", 0.5, 0.10): "r = 0.544 below Lube's 0.60",
+    ("dp", 4.0, 0.06): "H_inf/H0 = 0.346, 20.6 % below a^-0.6 = 0.435",
 }
 SWEEP = [pytest.param(m, a, L0, marks=pytest.mark.xfail(strict=True, reason=KNOWN_OUT[m, a, L0]))
          if (m, a, L0) in KNOWN_OUT else (m, a, L0)
          for m in ("ngf", "dp") for a in (0.5, 1.0, 2.0, 4.0) for L0 in (0.06, 0.10)]
-APIC = {"solver": {"flip_ratio": 0.0}}  # the G2P transfer of the simulator before
+APIC = {"solver": {"flip_ratio": 0.0}}  # the G2P transfer of the simulator before the blend
 
 
 @pytest.mark.slow
@@ -103,78 +103,51 @@ def test_column_collapse_sweep(material, a, L0):
     _check_collapse(material, a, L0)
 
 
-# The exact 2x2 SVD (solver.svd = "exact", not yet the default: README "The 2x2 SVD"), swept
-# at L0/dx = 40, where the runout of both materials changes by <= 5 % to L0/dx = 80 except
-# NGF a = 1 (test_column_collapse_convergence_exact_svd)
+# The same sweep at L0/dx = 40, where the runout of both materials changes by <= 5 % to
+# L0/dx = 80 except NGF a = 1 (test_column_collapse_convergence)
 # (`bench/validate_sim.py --svd exact --cells 40 --materials M --json
 # bench/results/validate_sim_exact_M.json`, 24 Dec). Out: NGF runs out 2-2.5 % short of
 # Lube's line at a = 0.5 (L0 = 0.06 m) and a = 2; every DP case is inside.
-EXACT = {"solver": {"svd": "exact"}}
-KNOWN_OUT_EXACT = {
+KNOWN_OUT_40 = {
     ("ngf", 0.5, 0.06): "r = 0.587 below Lube's 0.60",
     ("ngf", 2.0, 0.06): "r = 2.966 below Lube's 3.016",
     ("ngf", 2.0, 0.10): "r = 2.956 below Lube's 3.016",
 }
-SWEEP_EXACT = [pytest.param(m, a, L0, marks=pytest.mark.xfail(
-    strict=True, reason=KNOWN_OUT_EXACT[m, a, L0])) if (m, a, L0) in KNOWN_OUT_EXACT
+SWEEP_40 = [pytest.param(m, a, L0, marks=pytest.mark.xfail(
+    strict=True, reason=KNOWN_OUT_40[m, a, L0])) if (m, a, L0) in KNOWN_OUT_40
     else (m, a, L0) for m in ("ngf", "dp") for a in (0.5, 1.0, 2.0, 4.0) for L0 in (0.06, 0.10)]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("material,a,L0", SWEEP_EXACT)
-def test_column_collapse_sweep_exact_svd(material, a, L0):
-    _check_collapse(material, a, L0, 40, overrides=EXACT)
+@pytest.mark.parametrize("material,a,L0", SWEEP_40)
+def test_column_collapse_sweep_40_cells(material, a, L0):
+    _check_collapse(material, a, L0, 40)
 
 
-# NGF a = 2 sits at the 5 % line, on one side or the other by the host's rounding: the
-# collapse amplifies the last bits (bitwise reproducible per host kind, see
-# gran_sim.version.host_signature), so r(L0/20) came out 3.106 on the hosts of 15 Dec
-# (-3.4 % per halving) and 3.191 on an AVX2-only AMD EPYC on 21 Dec (-5.5 %; r(L0/40)
-# 2.999 / 3.015). Not strict: it passes on some hosts.
-HOST_DEPENDENT = {("ngf", 2.0): "r 3.191 -> 3.015 (-5.5 %) on AMD EPYC (AVX2), 3.106 -> 2.999 "
-                                "(-3.4 %) on the hosts of 15 Dec"}
-CONVERGENCE = [pytest.param(m, a, marks=pytest.mark.xfail(strict=False,
-                                                          reason=HOST_DEPENDENT[m, a]))
-               if (m, a) in HOST_DEPENDENT else (m, a)
-               for m in ("ngf", "dp") for a in (1.0, 2.0)]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("material,a", CONVERGENCE)
-def test_column_collapse_convergence(material, a):
-    """The runout changes by <= 5 % from the validation resolution L0/dx = 20 to dx/2 with
-    the default blend solver.flip_ratio = 0.99 (bench/results/validate_sim.json, 21 Dec:
-    a = 1: NGF 1.430 -> 1.460 (+2.1 %), DP 2.033 -> 2.087 (+2.7 %); a = 2: NGF 3.191 ->
-    3.015 (-5.5 %, HOST_DEPENDENT), DP 4.337 -> 4.231 (-2.4 %)). Other blends, NGF a = 2
-    (`python bench/flip_convergence.py F`, 15 Dec): 0.98 -5.9 %, 0.95 -6.3 %, 0.90 -7.4 %;
-    pure APIC (test_apic_runout_unconverged) +18-22 % at a = 1."""
-    r1 = column_collapse(material, a, 0.10, 20).r
-    r2 = column_collapse(material, a, 0.10, 40).r
-    assert abs(r2 / r1 - 1.0) <= 0.05, (
-        f"{material} a={a}: r(L0/20) = {r1:.3f}, r(L0/40) = {r2:.3f}, "
-        f"change {r2 / r1 - 1:+.1%}")
-
-
-# exact SVD, L0 = 0.10 m, per halving (bench/results/validate_sim_exact_M.json, 24 Dec)
-KNOWN_UNCONVERGED_EXACT = {
+# L0 = 0.10 m, per halving (bench/results/validate_sim_exact_M.json, 24 Dec). With ti.svd
+# (the simulator before) NGF a = 2 sat at the 5 % line from L0/20 to L0/40, on one side or
+# the other by the host's rounding (-5.5 % on an AMD EPYC, -3.4 % on the hosts of 15 Dec).
+KNOWN_UNCONVERGED = {
     ("ngf", 1.0, 40): "r 1.447 -> 1.340 (-7.4 %) from L0/40 to L0/80",
     ("ngf", 2.0, 20): "r 3.119 -> 2.956 (-5.2 %) from L0/20 to L0/40",
 }
-CONVERGENCE_EXACT = [pytest.param(m, a, c, marks=pytest.mark.xfail(
-    strict=True, reason=KNOWN_UNCONVERGED_EXACT[m, a, c]))
-    if (m, a, c) in KNOWN_UNCONVERGED_EXACT else (m, a, c)
+CONVERGENCE = [pytest.param(m, a, c, marks=pytest.mark.xfail(
+    strict=True, reason=KNOWN_UNCONVERGED[m, a, c]))
+    if (m, a, c) in KNOWN_UNCONVERGED else (m, a, c)
     for m in ("ngf", "dp") for a in (1.0, 2.0) for c in (20, 40)]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("material,a,cells", CONVERGENCE_EXACT)
-def test_column_collapse_convergence_exact_svd(material, a, cells):
-    """With solver.svd = "exact" the runout changes by <= 5 % from L0/dx = cells to 2 cells
-    (L0/80 takes 4-15 min a case here)."""
-    r1 = column_collapse(material, a, 0.10, cells, overrides=EXACT).r
-    r2 = column_collapse(material, a, 0.10, 2 * cells, overrides=EXACT).r
+@pytest.mark.parametrize("material,a,cells", CONVERGENCE)
+def test_column_collapse_convergence(material, a, cells):
+    """The runout changes by <= 5 % from L0/dx = cells to 2 cells (measured, 24 Dec:
+    a = 1: NGF 1.445 -> 1.447 -> 1.340, DP 2.039 -> 2.089 -> 2.033; a = 2: NGF 3.119 ->
+    2.956 -> 2.941, DP 4.337 -> 4.244 -> 4.188 at L0/dx = 20 / 40 / 80; L0/80 takes 4-15 min
+    a case here)."""
+    r1 = column_collapse(material, a, 0.10, cells).r
+    r2 = column_collapse(material, a, 0.10, 2 * cells).r
     assert abs(r2 / r1 - 1.0) <= 0.05, (
-        f"{material} a={a} exact SVD: r(L0/{cells}) = {r1:.3f}, r(L0/{2 * cells}) = "
+        f"{material} a={a}: r(L0/{cells}) = {r1:.3f}, r(L0/{2 * cells}) = "
         f"{r2:.3f}, change {r2 / r1 - 1:+.1%}")
 
 
@@ -182,8 +155,10 @@ def test_column_collapse_convergence_exact_svd(material, a, cells):
 @pytest.mark.parametrize("material", ["ngf", "dp"])
 def test_apic_runout_unconverged(material):
     """Why the default blends FLIP in: with pure APIC (flip_ratio = 0) the a = 1 runout
-    grows by more than 5 % from L0/dx = 20 to 40 (measured NGF 1.21 -> 1.48, +22 %; DP
-    1.83 -> 2.16, +18 %, bench/validate_sim.py --flip-ratio 0)."""
+    grows by more than 5 % from L0/dx = 20 to 40 (measured with the exact SVD,
+    bench/transfer_checks.py, 24 Dec: NGF 1.221 -> 1.453, +19.0 %; DP 1.832 -> 2.174,
+    +18.7 %; with ti.svd NGF 1.21 -> 1.48, +22 %; DP 1.83 -> 2.16, +18 %,
+    bench/validate_sim.py --flip-ratio 0)."""
     r1 = column_collapse(material, 1.0, 0.10, 20, overrides=APIC).r
     r2 = column_collapse(material, 1.0, 0.10, 40, overrides=APIC).r
     assert r2 / r1 - 1.0 > 0.10, (
@@ -194,13 +169,14 @@ def test_apic_runout_unconverged(material):
 @pytest.mark.parametrize("material", ["ngf", "dp"])
 def test_runout_independent_of_substep(material):
     """The default blend solver.flip_ratio = 0.99 makes the runout independent of the
-    substep count: twice the substeps change r(a = 1, L0/dx = 20) by <= 2 % (measured
-    1.4306 -> 1.4345 NGF, 2.0334 -> 2.0296 DP at 367 / 734 substeps; at 0.98 1.4315 ->
-    1.4265 NGF, 2.0207 -> 2.0347 DP). With pure APIC every transfer removes the sub-cell
-    velocity structure a frictional floor makes in the basal layer, once per substep, so
-    at a fixed cell the runout falls with the substep count (DP: r = 1.95 / 1.84 / 1.71
-    at 196 / 367 / 734 substeps, -7.8 % per doubling; unchanged on a frictionless floor,
-    3.0556 / 3.0554; bench/floor_friction.py)."""
+    substep count: twice the substeps change r(a = 1, L0/dx = 20) by <= 2 % (measured with
+    the exact SVD, bench/transfer_checks.py, 24 Dec: 1.4446 -> 1.4432 NGF, 2.0393 ->
+    2.0299 DP at 367 / 734 substeps; with ti.svd 1.4306 -> 1.4345 NGF, 2.0334 -> 2.0296 DP;
+    at the blend 0.98 1.4315 -> 1.4265 NGF, 2.0207 -> 2.0347 DP). With pure APIC every
+    transfer removes the sub-cell velocity structure a frictional floor makes in the basal
+    layer, once per substep, so at a fixed cell the runout falls with the substep count
+    (DP: r = 1.95 / 1.84 / 1.71 at 196 / 367 / 734 substeps, -7.8 % per doubling; unchanged
+    on a frictionless floor, 3.0556 / 3.0554; bench/floor_friction.py)."""
     auto = column_collapse(material, 1.0, 0.10, 20)
     twice = column_collapse(material, 1.0, 0.10, 20,
                             overrides={"solver": {"substeps": 2 * auto.substeps}})
