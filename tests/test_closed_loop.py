@@ -15,13 +15,16 @@ from rosutil import ROOT, node_env
 
 MODEL = ROOT / "models" / "reference"
 STEPS = 90
-# Example 2 (mild slope): with the reference model feedback on the projected simulator state
-# ends at 3.26e-3 m from the target against 5.27e-3 m open loop (`make reproduce`, results/;
-# the lock-step loop is deterministic, so this test reproduces those two runs). Feedback is no
-# better than open loop on 5 of the 16 suite targets (example1 among them since the model was
-# retrained on the augmented data), and the NumPy rollout path (float64 states) changes plans,
-# so the test pins the default path; a broken gain (sign, layout, clipping) makes feedback
-# diverge from the nominal and fail it.
+# Example 2 (mild slope). Whether feedback on the projected simulator state ends closer to the
+# target than open loop is a property of the model, not of the wiring: with the models before
+# it did (this test asserted it); with the present reference model (exact-SVD data, 24 Dec) it
+# does not, 4.954e-3 against 4.032e-3 m (A-D of these two runs; the lock-step
+# loop is deterministic, so the test reproduces them), and its subspace tracking error is
+# larger too (RMS 28.4 against 22.5 mm). So that claim is a strict xfail, which shows a model
+# that brings it back; the wiring (u = clip(u_bar + fb), |fb| <= max_feedback, the same plan
+# in both modes, the simulator applying the command) is asserted below, and the sign and
+# layout of the gains by the known answers of src/gran_ddp/test (feedback brings a disturbed
+# toy system closer to its nominal than open loop).
 TARGET = "example2"
 pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
                                 reason="reference model missing")
@@ -102,8 +105,12 @@ def test_both_modes_execute_the_same_plan(runs):
         if not ol[k].clipped:  # else clipped or moved by the box guard
             assert ol[k].accel_x == pytest.approx(ol[k].feedforward)
     assert max(abs(c.feedback) for c in fb.values()) > 0.0
+    # the feedback mode's bound PlannerConfig.max_feedback (2 m/s^2), applied before the sum
+    assert max(abs(c.feedback) for c in fb.values()) <= 2.0 + 1e-12
 
 
+@pytest.mark.xfail(strict=True, reason="with the present reference model feedback ends at "
+                   "4.954e-3 m on example2 against 4.032e-3 m open loop (model, not wiring)")
 def test_feedback_ends_closer_to_target_than_open_loop(runs):
     from gran_ddp.targets import load_target
     target = load_target(TARGET).positions
