@@ -152,6 +152,9 @@ def _solver_timer(cfg: SimConfig, batch: int = 1,
 VARIANTS = {"APIC": ("APIC (flip_ratio 0)", "default / APIC"),
             "parallel": ("parallel loops (atomic P2G)", "serial / parallel"),
             "taichi-svd": ("ti.svd (solver.svd taichi)", "default / ti.svd")}
+# variants that change a solver option -> (their command-line flag, their solver section)
+SOLVER_VARIANTS = {"APIC": ("apic", {"flip_ratio": 0.0}),      # the pure APIC transfer
+                   "taichi-svd": ("taichi_svd", {"svd": "taichi"})}  # ti.svd, the one before
 
 
 def main() -> None:
@@ -182,14 +185,10 @@ def main() -> None:
             cases[mat] = _solver_timer(cfg)
             if args.parallel:  # the same solver with the loops of a multi-threaded run
                 cases[mat + " parallel"] = _solver_timer(cfg, parallel_loops=True)
-            if args.apic:  # the same solver with the pure APIC transfer (flip_ratio = 0)
-                cases[mat + " APIC"] = _solver_timer(SimConfig.from_dict(
-                    {"material": mat, "scene": {"n_particles": n},
-                     "solver": {"flip_ratio": 0.0}}))
-            if args.taichi_svd:  # the same solver with ti.svd (the simulator before)
-                cases[mat + " taichi-svd"] = _solver_timer(SimConfig.from_dict(
-                    {"material": mat, "scene": {"n_particles": n},
-                     "solver": {"svd": "taichi"}}))
+            for variant, (flag, solver) in SOLVER_VARIANTS.items():  # one option changed
+                if getattr(args, flag):
+                    cases[f"{mat} {variant}"] = _solver_timer(SimConfig.from_dict(
+                        {"material": mat, "scene": {"n_particles": n}, "solver": solver}))
         ref_timer = _reference_timer(n)
         ref_rates: list[float] = []
         rates: dict[str, list[float]] = {k: [] for k in cases}

@@ -106,7 +106,8 @@ def test_both_modes_execute_the_same_plan(runs):
             assert ol[k].accel_x == pytest.approx(ol[k].feedforward)
     assert max(abs(c.feedback) for c in fb.values()) > 0.0
     # the feedback mode's bound PlannerConfig.max_feedback (2 m/s^2), applied before the sum
-    assert max(abs(c.feedback) for c in fb.values()) <= 2.0 + 1e-12
+    from gran_ddp.planner import PlannerConfig
+    assert max(abs(c.feedback) for c in fb.values()) <= PlannerConfig().max_feedback + 1e-12
 
 
 @pytest.mark.xfail(strict=True, reason="with the present reference model feedback ends at "

@@ -80,7 +80,7 @@ def test_column_collapse_band(material, a):
 
 # Cases outside the bands on this simulator at L0/dx = 20 (default: the exact 2x2 SVD,
 # solver.svd = "exact", and the FLIP blend 0.99; `bench/validate_sim.py --svd exact --cells 20
-# --levels 20 --materials M --json bench/results/validate_sim_exact20_M.json`, 24 Dec): strict
+# --levels '' --materials M --json bench/results/validate_sim_exact20_M.json`, 24 Dec): strict
 # xfail, so a fix turns them into failures until the entry is removed. DP a = 4 at
 # L0 = 0.10 m is inside by a hair (H_inf/H0 19.96 % below a^-0.6). With ti.svd (the
 # simulator before, solver.svd = "taichi") 4 cases were out (bench/results/validate_sim.json):
