@@ -26,6 +26,7 @@ setup(
             "ddp_node = gran_ddp.ddp_node:main",
             "onpolicy = gran_ddp.onpolicy_cli:main",
             "tune = gran_ddp.tune_cli:main",
+            "tuning_report = gran_ddp.tuning_report_cli:main",
             "own_motion = gran_ddp.own_motion_cli:main",
         ],
     },

@@ -23,8 +23,11 @@ too briefly, naming the violation.
 ``EVAL_SUITE`` (14 targets, every family and both directions, widths 0.30-0.45 m) and
 ``TUNING_SET`` (13 targets, other parameters, widths and seeds; the first 5 until 23 Dec
 2026, the two whose stop exceeds u_max since 24 Dec) are disjoint: weights and
-defaults are tuned on the tuning set only. The presets example1/example2
-(:func:`gran_ddp.targets.preset_motion`) are written beside the suite.
+defaults are tuned on the tuning set only. ``TUNING_REPLICATES`` (26) are the 13
+tuning motions again, each in two other widths and seeds (split "tuning", folder
+``tuning_replicates``): with them a sweep sees how far A-D moves with the scene alone.
+The presets example1/example2 (:func:`gran_ddp.targets.preset_motion`) are written beside
+the suite.
 
 Files (:func:`write_suite`): ``<out>/<split>/<name>.npz`` (gran_ddp.targets format, loadable
 with ``allow_pickle=False``; meta JSON with the motion, config, seed, split and simulator
@@ -37,7 +40,7 @@ import json
 import math
 import subprocess
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +82,7 @@ class MotionSpec:
     description: str = ""
     a_max: float = A_MAX  # [m/s^2] largest |a| the motion may use (above u_max: a stop the
     # planner cannot copy, as example1's)
+    replicate_of: str = ""  # a replicate (see :func:`replicate`): the motion's own name
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -239,6 +243,33 @@ TUNING_SET: tuple[MotionSpec, ...] = (
                "tuning", "slow push to -x, stop at +9.35 m/s^2 (above u_max)", a_max=9.5),
 )
 
+DESIGN_WIDTHS = (0.30, 0.35, 0.40, 0.45)  # [m] gran_sim.design's box widths
+REPLICATES = 2  # replicates of every tuning motion
+
+
+def replicate(spec: MotionSpec, r: int) -> MotionSpec:
+    """Replicate ``r`` (1, 2, ...) of a tuning motion: the same motion in another design
+    width (``r + 1`` steps further along DESIGN_WIDTHS, cyclically: r = 1 the width two
+    steps away, r = 2 the next one) with seed ``spec.seed + 100 r``, named
+    ``<name>_r<r>``. The replicates measure how much a closed loop's A-D moves with the
+    scene alone (block jitter, width) at a fixed motion, i.e. the noise any comparison of
+    settings on the tuning set has to clear."""
+    if spec.split != "tuning" or r < 1:
+        raise TargetError(f"replicate {r} of {spec.name!r}: only tuning motions are "
+                          "replicated, r >= 1")
+    k = DESIGN_WIDTHS.index(spec.width) if spec.width in DESIGN_WIDTHS else 0
+    width = DESIGN_WIDTHS[(k + 2 - (r - 1)) % len(DESIGN_WIDTHS)]
+    return replace(spec, name=f"{spec.name}_r{r}", width=width, seed=spec.seed + 100 * r,
+                   replicate_of=spec.name,
+                   description=f"{spec.description} (replicate {r}: width {width:.2f} m, "
+                               f"seed {spec.seed + 100 * r})")
+
+
+# the tuning motions again in other widths and seeds (make_targets --suite --split
+# replicates, written to <out>/tuning_replicates/; not part of "all")
+TUNING_REPLICATES: tuple[MotionSpec, ...] = tuple(
+    replicate(s, r) for r in range(1, REPLICATES + 1) for s in TUNING_SET)
+
 PRESET_SPECS: tuple[MotionSpec, ...] = (
     MotionSpec("example1", "preset", 1, {}, 0.40, 0, "eval",
                "steep slope: slow push to +x, hard stop (-9 m/s^2, above u_max = 8)"),
@@ -249,15 +280,18 @@ assert tuple(s.name for s in PRESET_SPECS) == PRESETS
 
 
 def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[MotionSpec]:
-    """Specs of ``split`` ("eval": the suite and the presets, "tuning", "all"), optionally
-    only those named in ``only``."""
-    if split not in ("eval", "tuning", "all"):
-        raise TargetError(f"split must be 'eval', 'tuning' or 'all', got {split!r}")
+    """Specs of ``split`` ("eval": the suite and the presets, "tuning", "all" = both,
+    "replicates": TUNING_REPLICATES), optionally only those named in ``only``."""
+    if split not in ("eval", "tuning", "all", "replicates"):
+        raise TargetError(f"split must be 'eval', 'tuning', 'all' or 'replicates', got "
+                          f"{split!r}")
     specs = []
     if split in ("eval", "all"):
         specs += [*EVAL_SUITE, *PRESET_SPECS]
     if split in ("tuning", "all"):
         specs += list(TUNING_SET)
+    if split == "replicates":
+        specs += list(TUNING_REPLICATES)
     if only:
         known = {s.name for s in specs}
         missing = sorted(set(only) - known)
@@ -320,6 +354,7 @@ def simulate_targets(cfg: object, specs: Sequence[MotionSpec], batch_size: int =
     targets = []
     for s, a, chk, ep in zip(specs, motions, checks, eps):
         meta = {"description": s.description, "seed": s.seed, "split": s.split,
+                "replicate_of": s.replicate_of,
                 "material": cfg.material, "config": config, "simulator": version,
                 "motion": {"family": s.family, "direction": s.direction,
                            "params": dict(s.params), **chk},
@@ -329,6 +364,12 @@ def simulate_targets(cfg: object, specs: Sequence[MotionSpec], batch_size: int =
                               initial_box_vel=ep.box_vel[:C1], reference_accels=a,
                               box_width=float(s.width), meta=meta))
     return targets
+
+
+def spec_folder(spec: MotionSpec) -> str:
+    """Folder of a spec's file under a suite root: its split, ``tuning_replicates`` for a
+    replicate (so that ``tune --targets ROOT/tuning`` keeps meaning the tuning set)."""
+    return f"{spec.split}_replicates" if spec.replicate_of else spec.split
 
 
 def write_suite(out: str | Path, cfg: object, specs: Sequence[MotionSpec],
@@ -341,7 +382,7 @@ def write_suite(out: str | Path, cfg: object, specs: Sequence[MotionSpec],
     targets = simulate_targets(cfg, specs, batch_size, min_rest, progress)
     entries = []
     for spec, tgt in zip(specs, targets):
-        path = out / spec.split / f"{spec.name}.npz"
+        path = out / spec_folder(spec) / f"{spec.name}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
         tgt.save(path)
         entries.append({"name": spec.name, "file": str(path.relative_to(out)),

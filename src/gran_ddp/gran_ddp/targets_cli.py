@@ -5,11 +5,12 @@ slope) and a PNG of each; the committed presets live in gran_ddp/targets/ and we
 the defaults.
 
 Suite (--suite): the evaluation suite (14 targets of several motion families over the
-design's box widths, plus example1/example2) and the separate tuning set (5 targets) of
+design's box widths, plus example1/example2) and the separate tuning set (13 targets) of
 gran_ddp.target_suite, written to <out>/eval/*.npz, <out>/tuning/*.npz and the manifest
 <out>/suite.json (motion, config, seed and simulator version of every target), e.g.
 
-    make_targets --suite --out targets/suite             # all 21 targets
+    make_targets --suite --out targets/suite             # all 29 targets
+    make_targets --suite --split replicates --out targets/replicates   # 26 tuning replicates
     make_targets --suite --out /tmp/t --split tuning --only tune_osc --n-particles 200
 """
 from __future__ import annotations
@@ -39,8 +40,11 @@ def main(argv: list[str] | None = None) -> int:
                              "--suite)")
     parser.add_argument("--suite", action="store_true",
                         help="make the evaluation suite and tuning set instead of the presets")
-    parser.add_argument("--split", default="all", choices=["all", "eval", "tuning"],
-                        help="with --suite: which targets")
+    parser.add_argument("--split", default="all",
+                        choices=["all", "eval", "tuning", "replicates"],
+                        help="with --suite: which targets (replicates: the tuning motions "
+                             "in two other widths and seeds each, to <out>/tuning_replicates; "
+                             "not part of all)")
     parser.add_argument("--batch-size", type=int, default=8,
                         help="with --suite: episodes simulated together")
     args = parser.parse_args(argv)

@@ -6,7 +6,10 @@ one in-process closed loop (gran_ddp.inprocess_loop: the simulator, the projecti
 planner core of the node graph, without ROS) in a pool of worker processes, and writes
 OUT/tuning.json (every run, and per setting and mode the median / worst A-D, the largest
 final box speed and the share of targets where the mode is no worse than open loop) and
-OUT/tuning.md. Evaluation targets are refused (``split`` "eval" in their meta): a sweep that
+OUT/tuning.md, with every setting compared with the first one target by target (sign test
+and bootstrap interval of the median difference, gran_ddp.tuning_stats) and, where the
+targets include replicates of a motion, the spread of A-D across its scenes. Evaluation
+targets are refused (``split`` "eval" in their meta): a sweep that
 looked at them would tune on the test set.
 
 The runs are tasks of a :mod:`gran_common.engine` engine (``--engine local`` process pool,
@@ -34,8 +37,8 @@ from gran_common.files import write_json_atomic
 from gran_ddp.costs import CostWeights
 from gran_ddp.targets import TargetError, expand_target_items, load_target
 
-__all__ = ["markdown", "model_hash", "parse_grid", "run_key", "run_sweep", "setting_config",
-           "summarise"]
+__all__ = ["markdown", "model_hash", "parse_grid", "report", "run_key", "run_sweep",
+           "setting_config", "summarise", "write_report"]
 
 MODES = ("open_loop", "feedback", "mpc")
 # CostWeights fields, and the PlannerConfig field of the MPC mode's control weight
@@ -196,8 +199,44 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]]) -> str:
-    """The sweep as Markdown: per setting and mode, then every run."""
+def statistics_markdown(paired: list[dict[str, Any]], spread: list[dict[str, Any]]) -> list[str]:
+    """Markdown lines of the paired comparison and the replicate spread
+    (gran_ddp.tuning_stats); empty when there is neither."""
+    lines: list[str] = []
+    if paired:
+        lines += ["", "Paired against the baseline setting, target by target (difference = "
+                  "setting - baseline A-D; negative is better; gran_ddp.tuning_stats). A "
+                  "clear gain needs sign-test p < 0.05 and the whole 95 % bootstrap interval "
+                  "of the median difference below 0.", "",
+                  "| setting | baseline | mode | targets | better / worse / tied | "
+                  "median difference [mm] | 95 % interval [mm] | sign-test p | clear gain |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for c in paired:
+            lines.append(f"| {c['setting']} | {c['baseline']} | {c['mode']} | {c['targets']} "
+                         f"| {c['better']} / {c['worse']} / {c['ties']} | "
+                         f"{c['median_diff_mm']:+.2f} | {c['ci_mm'][0]:+.2f} .. "
+                         f"{c['ci_mm'][1]:+.2f} | {c['sign_test_p']:.3f} | "
+                         f"{'yes' if c['clear_gain'] else 'no'} |")
+    if spread:
+        lines += ["", "Spread over a motion's scenes (the motion and its replicates in other "
+                  "widths and seeds, gran_ddp.target_suite.TUNING_REPLICATES): A-D range "
+                  "(max - min) and standard deviation across the scenes of one motion.", "",
+                  "| setting | mode | motions | scenes each | median range [mm] | "
+                  "largest range [mm] (motion) | median std [mm] |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in spread:
+            lines.append(f"| {r['setting']} | {r['mode']} | {r['motions']} | "
+                         f"{r['scenes_per_motion']} | {r['median_range_mm']:.2f} | "
+                         f"{r['max_range_mm']:.2f} ({r['max_range_motion']}) | "
+                         f"{r['median_std_mm']:.2f} |")
+    return lines
+
+
+def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]],
+             paired: list[dict[str, Any]] | None = None,
+             spread: list[dict[str, Any]] | None = None) -> str:
+    """The sweep as Markdown: per setting and mode, the paired comparison and replicate
+    spread when given, then every run."""
     lines = ["# Planner weight sweep on the tuning targets", "",
              "Written by `ros2 run gran_ddp tune` (gran_ddp.tuning). A-D: RMSE target vs the "
              "simulator's final frame, full space, in-process closed loop "
@@ -211,6 +250,7 @@ def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]]) -> str:
                      f"{fmt(s['median_A_D_mm'])} | {fmt(s['worst_A_D_mm'])} | "
                      f"{fmt4(s['max_final_speed'])} | "
                      f"{s['no_worse_than_open_loop'] or '-'} |")
+    lines += statistics_markdown(paired or [], spread or [])
     lines += ["", "| setting | target | mode | A-D [mm] | final speed [m/s] | box x [m] | "
               "max abs(u) | s |", "|---|---|---|---|---|---|---|---|"]
     for r in runs:
@@ -288,9 +328,28 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
         if own:
             engine.close()
     runs = [done[i] for i in range(len(tasks))]
-    summary = summarise(runs)
-    data = {"model": str(model_dir), "targets": [str(f) for f in files],
-            "grid": grid, "modes": list(modes), "summary": summary, "runs": runs}
-    write_json_atomic(out / "tuning.json", data)
-    (out / "tuning.md").write_text(markdown(summary, runs))
+    data = report(runs, model=str(model_dir), model_sha256=identity["model_sha256"],
+                  targets=[str(f) for f in files], grid=grid, modes=list(modes))
+    write_report(out, data)
     return data
+
+
+def report(runs: list[dict[str, Any]], baseline: dict | None = None,
+           **fields: Any) -> dict[str, Any]:
+    """tuning.json content of ``runs``: ``fields`` (model, grid, ...), the per-setting
+    summary, the paired comparison against ``baseline`` (default: the first run's setting)
+    and the replicate spread (gran_ddp.tuning_stats), and the runs."""
+    from gran_ddp.tuning_stats import paired_comparison, replicate_spread
+
+    return {**fields, "summary": summarise(runs),
+            "paired": paired_comparison(runs, baseline),
+            "replicate_spread": replicate_spread(runs), "runs": runs}
+
+
+def write_report(out: str | Path, data: dict[str, Any]) -> None:
+    """Write OUT/tuning.json (atomic) and OUT/tuning.md of a :func:`report`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "tuning.json", data)
+    (out / "tuning.md").write_text(markdown(data["summary"], data["runs"], data["paired"],
+                                            data["replicate_spread"]))

@@ -180,8 +180,16 @@ def test_sweep_writes_its_files_and_refuses_evaluation_targets(setup, tmp_path):
     assert all("error" not in r for r in data["runs"])
     on_disk = json.loads((tmp_path / "sweep" / "tuning.json").read_text())
     assert on_disk["summary"] == data["summary"] and len(on_disk["summary"]) == 2
-    assert "| {'control': 0.01} | open_loop | 1/1 |" in (
-        tmp_path / "sweep" / "tuning.md").read_text()
+    md = (tmp_path / "sweep" / "tuning.md").read_text()
+    assert "| {'control': 0.01} | open_loop | 1/1 |" in md
+    # the second setting against the first on the one target, and the model's identity
+    (pair,) = on_disk["paired"]
+    assert pair["setting"] == {"control": 0.01} and pair["baseline"] == {"control": 0.1}
+    ads = [r["A_D_mm"] for r in data["runs"]]
+    assert pair["median_diff_mm"] == pytest.approx(ads[1] - ads[0])
+    assert pair["targets"] == 1 and not pair["clear_gain"]
+    assert on_disk["replicate_spread"] == [] and len(on_disk["model_sha256"]) == 64
+    assert "| {'control': 0.01} | {'control': 0.1} | open_loop | 1 |" in md
 
 
 def test_mode_configs_and_sweep_settings():

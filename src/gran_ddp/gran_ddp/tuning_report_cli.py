@@ -1,0 +1,127 @@
+"""`ros2 run gran_ddp tuning_report`: one tuning report from the runs of several sweeps.
+
+  ros2 run gran_ddp tuning_report --sweeps results/tuning/exact_mpc_weight runs/tune_rep \\
+      --baseline mpc_control_weight=0.03 --out results/tuning/exact_mpc_weight_39
+
+Reads each sweep's tuning.json (a file or the directory holding it), merges the runs and
+writes OUT/tuning.json and OUT/tuning.md as `tune` does (gran_ddp.tuning.report): summary per
+setting and mode, every setting against ``--baseline`` target by target (sign test and
+bootstrap interval, gran_ddp.tuning_stats), the spread across a motion's replicates.
+Sweeps of different models are refused (their model_sha256, or without one their model
+path, must agree), and so is a (setting, target, mode) whose A-D differs between two sweeps
+(the loops are deterministic: the same run gives the same bits). Exit status 0 done, 2 bad
+input.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+RUN_KEYS = ("setting", "target", "mode", "A_D_mm", "final_box_speed")
+
+
+def load_sweep(item: str) -> dict[str, Any]:
+    """tuning.json of ``item`` (the file, or a directory holding it); ValueError naming it."""
+    p = Path(item)
+    f = p / "tuning.json" if p.is_dir() else p
+    if not f.is_file():
+        raise ValueError(f"--sweeps {item}: no tuning.json there")
+    try:
+        data = json.loads(f.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--sweeps {item}: {f} is not JSON ({err})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("runs"), list):
+        raise ValueError(f"--sweeps {item}: {f} has no 'runs' list (not a tune report)")
+    for i, r in enumerate(data["runs"]):
+        need = RUN_KEYS if "error" not in r else RUN_KEYS[:3]
+        missing = [k for k in need if not isinstance(r, dict) or k not in r]
+        if missing:
+            raise ValueError(f"--sweeps {item}: run {i} lacks {missing} (a run needs "
+                             f"{list(RUN_KEYS)}, or its 'error')")
+    return data
+
+
+def merge(sweeps: list[dict[str, Any]], names: list[str]) -> tuple[list[dict], dict]:
+    """Runs of all sweeps without repeats, and the model identity they share."""
+    shas = {s.get("model_sha256") for s in sweeps} - {None}
+    if len(shas) > 1:
+        raise ValueError(f"the sweeps ran different models (model_sha256 {sorted(shas)})")
+    if not shas:
+        paths = {s.get("model") for s in sweeps}
+        if len(paths) > 1:
+            raise ValueError(f"the sweeps name different models {sorted(map(str, paths))} and "
+                             "record no model_sha256 to tell they are the same")
+    seen: dict[str, tuple[dict, str]] = {}
+    runs = []
+    for sweep, name in zip(sweeps, names):
+        for r in sweep["runs"]:
+            key = json.dumps([r["setting"], r["target"], r["mode"]], sort_keys=True)
+            if key in seen:
+                first, where = seen[key]
+                if "error" not in r and "error" not in first and r["A_D_mm"] != first["A_D_mm"]:
+                    raise ValueError(f"run {key} gives A-D {first['A_D_mm']} mm in {where} and "
+                                     f"{r['A_D_mm']} mm in {name}: not the same code or model")
+                continue
+            seen[key] = (r, name)
+            runs.append(r)
+    models = {s.get("model") for s in sweeps}
+    return runs, {"model": sorted(map(str, models))[0] if len(models) == 1 else
+                  sorted(map(str, models)), "model_sha256": next(iter(shas), None)}
+
+
+def parse_baseline(items: list[str] | None) -> dict[str, float] | None:
+    """``["mpc_control_weight=0.03"]`` -> {"mpc_control_weight": 0.03}; None for none."""
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise ValueError(f"--baseline {item!r} must be NAME=VALUE with a number")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tuning_report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sweeps", nargs="+", required=True,
+                   help="tuning.json files or directories holding one")
+    p.add_argument("--baseline", nargs="*",
+                   help="NAME=VALUE of the setting the others are compared with (default: "
+                        "the first run's setting)")
+    p.add_argument("--out", required=True, help="directory for tuning.json and tuning.md")
+    args = p.parse_args(argv)
+    from gran_ddp.tuning import report, write_report
+
+    try:
+        sweeps = [load_sweep(s) for s in args.sweeps]
+        runs, identity = merge(sweeps, args.sweeps)
+        if not runs:
+            raise ValueError("the sweeps hold no runs")
+        data = report(runs, parse_baseline(args.baseline), **identity,
+                      sweeps=list(args.sweeps),
+                      command="tuning_report " + " ".join(sys.argv[1:] if argv is None
+                                                          else argv))
+        write_report(args.out, data)
+    except ValueError as err:
+        print(f"tuning_report: {err}", file=sys.stderr)
+        return 2
+    for c in data["paired"]:
+        print(f"{c['mode']:9s} {json.dumps(c['setting'])} vs {json.dumps(c['baseline'])}: "
+              f"{c['better']}/{c['worse']}/{c['ties']} better/worse/tied of {c['targets']}, "
+              f"median {c['median_diff_mm']:+.2f} mm [{c['ci_mm'][0]:+.2f}, "
+              f"{c['ci_mm'][1]:+.2f}], p = {c['sign_test_p']:.3f}"
+              f"{', clear gain' if c['clear_gain'] else ''}")
+    print(f"tuning_report: {len(runs)} runs -> {args.out}/tuning.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""Is a setting better than another on the tuning targets, or is the difference noise?
+
+Pure numpy/stdlib, no ROS and no torch. A sweep (gran_ddp.tuning) runs every setting on the
+same targets, so settings are compared *paired*, target by target:
+
+- :func:`sign_test_p`: exact two-sided sign test (ties dropped) of "better on as many targets
+  as worse", the distribution-free test of a paired median difference of zero;
+- :func:`bootstrap_median_ci`: percentile bootstrap interval of the median paired difference
+  (targets resampled with replacement; fixed seed, so a report is reproducible);
+- :func:`paired_comparison`: per mode, every setting against a baseline setting: targets,
+  better / worse / tied, median difference [mm], its 95 % interval, p, and ``clear_gain``
+  (p < ``alpha`` and the whole interval below zero) -- the rule a default has to pass before
+  it changes (README, gran_ddp: "Re-tuned on the exact-SVD simulator");
+- :func:`replicate_spread`: for targets that are replicates of one motion (names
+  ``<motion>_r<k>``, gran_ddp.target_suite.TUNING_REPLICATES) the spread of A-D across the
+  replicates of each motion at one setting and mode: how far the scene alone (block jitter,
+  box width) moves a closed loop's result.
+
+A run is a dict with at least ``setting`` (dict), ``target`` (name), ``mode`` and ``A_D_mm``
+(runs with ``error`` are skipped), as in tuning.json.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["bootstrap_median_ci", "motion_of", "paired_comparison", "replicate_spread",
+           "sign_test_p"]
+
+TIE_MM = 1e-6  # |difference| at or below this [mm] is a tie (identical runs differ by 0)
+_REPLICATE = re.compile(r"^(?P<motion>.+)_r(?P<k>\d+)$")
+
+
+def _key(setting: dict) -> str:
+    return json.dumps(setting, sort_keys=True)
+
+
+def sign_test_p(better: int, worse: int) -> float:
+    """Exact two-sided sign-test p-value of ``better`` against ``worse`` paired outcomes
+    (ties already dropped): P(min(B, n - B) <= min(better, worse)) for B ~ Binomial(n, 1/2),
+    n = better + worse; 1.0 when n = 0. E.g. 9 of 13 gives 0.267, 10 of 10 gives 0.00195."""
+    if better < 0 or worse < 0:
+        raise ValueError(f"counts must be >= 0, got better = {better}, worse = {worse}")
+    n = better + worse
+    if n == 0:
+        return 1.0
+    k = min(better, worse)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+def bootstrap_median_ci(diffs: Sequence[float], level: float = 0.95, resamples: int = 4000,
+                        seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval [mm] of the median of paired differences ``diffs``
+    (resampled with replacement ``resamples`` times with numpy's PCG64 of ``seed``)."""
+    d = np.asarray(diffs, dtype=np.float64).reshape(-1)
+    if d.size == 0:
+        raise ValueError("no paired differences to bootstrap")
+    if not (0.0 < level < 1.0) or resamples < 1:
+        raise ValueError(f"level = {level} must lie in (0, 1) and resamples = {resamples} "
+                         "must be >= 1")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, d.size, size=(resamples, d.size))
+    med = np.median(d[idx], axis=1)
+    lo, hi = np.quantile(med, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(lo), float(hi)
+
+
+def _by_target(runs: list[dict[str, Any]], setting: str, mode: str) -> dict[str, float]:
+    return {r["target"]: float(r["A_D_mm"]) for r in runs
+            if "error" not in r and r["mode"] == mode and _key(r["setting"]) == setting}
+
+
+def paired_comparison(runs: list[dict[str, Any]], baseline: dict | None = None,
+                      alpha: float = 0.05, level: float = 0.95,
+                      resamples: int = 4000) -> list[dict[str, Any]]:
+    """Every (setting, mode) against ``baseline`` (default: the setting of the first run) on
+    the targets both ran without error; differences are setting - baseline A-D [mm], so a
+    negative median is a gain. Returns one dict per compared (setting, mode) with
+    ``targets``, ``better``, ``worse``, ``ties``, ``median_diff_mm``, ``ci_mm`` [lo, hi],
+    ``sign_test_p`` and ``clear_gain`` (p < alpha and hi < 0)."""
+    if not runs:
+        return []
+    base = _key(runs[0]["setting"] if baseline is None else baseline)
+    settings = list(dict.fromkeys(_key(r["setting"]) for r in runs))
+    if base not in settings:
+        raise ValueError(f"baseline setting {base} is not among the runs' settings "
+                         f"{settings}")
+    modes = list(dict.fromkeys(r["mode"] for r in runs))
+    out = []
+    for mode in modes:
+        ref = _by_target(runs, base, mode)
+        for s in settings:
+            if s == base:
+                continue
+            other = _by_target(runs, s, mode)
+            common = sorted(set(ref) & set(other))
+            if not common:
+                continue
+            d = np.array([other[t] - ref[t] for t in common])
+            better = int(np.sum(d < -TIE_MM))
+            worse = int(np.sum(d > TIE_MM))
+            p = sign_test_p(better, worse)
+            lo, hi = bootstrap_median_ci(d, level, resamples)
+            out.append({"setting": json.loads(s), "baseline": json.loads(base), "mode": mode,
+                        "targets": len(common), "better": better, "worse": worse,
+                        "ties": len(common) - better - worse,
+                        "median_diff_mm": float(np.median(d)), "ci_mm": [lo, hi],
+                        "ci_level": level, "sign_test_p": p,
+                        "clear_gain": bool(p < alpha and hi < 0.0)})
+    return out
+
+
+def motion_of(target: str) -> str:
+    """The motion a target name replicates: ``tune_osc_r2`` -> ``tune_osc``; a name without
+    the ``_r<k>`` suffix is its own motion."""
+    m = _REPLICATE.match(target)
+    return m.group("motion") if m else target
+
+
+def replicate_spread(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (setting, mode): over the motions run in >= 2 scenes (the motion itself and its
+    replicates), the median and largest range (max - min) of A-D [mm] across a motion's
+    scenes, and the median standard deviation (ddof 1). Empty when no motion has
+    replicates among the runs."""
+    groups: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for r in runs:
+        if "error" in r:
+            continue
+        g = groups.setdefault((_key(r["setting"]), r["mode"]), {})
+        g.setdefault(motion_of(r["target"]), []).append(float(r["A_D_mm"]))
+    out = []
+    for (s, mode), motions in groups.items():
+        reps = {m: np.array(v) for m, v in motions.items() if len(v) >= 2}
+        if not reps:
+            continue
+        ranges = np.array([v.max() - v.min() for v in reps.values()])
+        stds = np.array([v.std(ddof=1) for v in reps.values()])
+        worst = max(reps, key=lambda m: reps[m].max() - reps[m].min())
+        out.append({"setting": json.loads(s), "mode": mode, "motions": len(reps),
+                    "scenes_per_motion": int(np.median([v.size for v in reps.values()])),
+                    "median_range_mm": float(np.median(ranges)),
+                    "max_range_mm": float(ranges.max()), "max_range_motion": worst,
+                    "median_std_mm": float(np.median(stds))})
+    return out

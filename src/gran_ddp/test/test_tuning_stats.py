@@ -1,0 +1,186 @@
+"""Paired comparison of sweep settings (gran_ddp.tuning_stats), the tuning report that merges
+sweeps (gran_ddp.tuning_report_cli) and the tuning replicates (gran_ddp.target_suite).
+
+Known answers: the sign test against direct enumeration of the binomial and published
+values (9 of 13: p = 0.267; 10 of 10: 2 / 1024), a constant difference has a zero-width
+bootstrap interval, a setting better on every one of 10 targets is a clear gain and one
+better on 6 of 10 is not."""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from gran_ddp.target_suite import (
+    DESIGN_WIDTHS,
+    EVAL_SUITE,
+    TUNING_REPLICATES,
+    TUNING_SET,
+    replicate,
+    spec_folder,
+    suite_specs,
+)
+from gran_ddp.targets import TargetError
+from gran_ddp.tuning_stats import (
+    bootstrap_median_ci,
+    motion_of,
+    paired_comparison,
+    replicate_spread,
+    sign_test_p,
+)
+
+
+def _brute_sign_p(better: int, worse: int) -> float:
+    n = better + worse
+    k = min(better, worse)
+    count = sum(1 for signs in itertools.product((0, 1), repeat=n)
+                if min(sum(signs), n - sum(signs)) <= k)
+    return min(1.0, count / 2 ** n)
+
+
+def test_sign_test_matches_enumeration_and_known_values():
+    assert sign_test_p(9, 4) == pytest.approx(0.2668, abs=1e-4)
+    assert sign_test_p(10, 0) == pytest.approx(2 / 1024)
+    assert sign_test_p(0, 0) == 1.0 and sign_test_p(3, 3) == 1.0
+    for b, w in [(0, 1), (1, 4), (2, 9), (6, 6), (11, 1), (7, 3)]:
+        assert sign_test_p(b, w) == pytest.approx(_brute_sign_p(b, w), rel=1e-12)
+        assert sign_test_p(b, w) == sign_test_p(w, b)
+    with pytest.raises(ValueError, match="counts must be >= 0, got better = -1"):
+        sign_test_p(-1, 2)
+
+
+def test_bootstrap_interval_contains_the_median_and_is_reproducible():
+    rng = np.random.default_rng(3)
+    d = rng.normal(-0.5, 1.0, size=25)
+    lo, hi = bootstrap_median_ci(d)
+    assert lo <= np.median(d) <= hi and hi - lo < 2.0
+    assert bootstrap_median_ci(d) == (lo, hi)  # fixed seed
+    assert bootstrap_median_ci(np.full(7, -1.25)) == (-1.25, -1.25)
+    with pytest.raises(ValueError, match="no paired differences"):
+        bootstrap_median_ci([])
+    with pytest.raises(ValueError, match="level = 1.5"):
+        bootstrap_median_ci(d, level=1.5)
+
+
+def _runs(ad_by_setting: dict[float, list[float]], mode: str = "mpc",
+          names: list[str] | None = None) -> list[dict]:
+    out = []
+    for r, ads in ad_by_setting.items():
+        for i, ad in enumerate(ads):
+            name = names[i] if names else f"t{i}"
+            out.append({"setting": {"control": r}, "target": name, "mode": mode,
+                        "A_D_mm": ad, "final_box_speed": 0.01, "box_x_min": 0.4,
+                        "box_x_max": 0.6, "peak_u": 8.0, "seconds": 1.0})
+    return out
+
+
+def test_paired_comparison_finds_a_clear_gain_and_only_then():
+    base = [5.0, 7.0, 3.0, 9.0, 4.0, 6.0, 8.0, 2.0, 5.5, 6.5]
+    better = [a - 1.0 for a in base]
+    mixed = [a - 1.0 for a in base[:6]] + [a + 1.0 for a in base[6:]]
+    runs = _runs({0.03: base, 0.1: better, 0.3: mixed, 1.0: list(base)})
+    runs.append({"setting": {"control": 1.0}, "target": "t0", "mode": "mpc",
+                 "error": "RuntimeError: x"})  # an errored run is skipped, not compared
+    res = {c["setting"]["control"]: c for c in paired_comparison(runs)}
+    assert set(res) == {0.1, 0.3, 1.0}
+    c = res[0.1]
+    assert (c["targets"], c["better"], c["worse"], c["ties"]) == (10, 10, 0, 0)
+    assert c["median_diff_mm"] == pytest.approx(-1.0) and c["ci_mm"] == [-1.0, -1.0]
+    assert c["sign_test_p"] == pytest.approx(2 / 1024) and c["clear_gain"]
+    m = res[0.3]
+    assert (m["better"], m["worse"]) == (6, 4) and not m["clear_gain"]
+    assert m["sign_test_p"] == pytest.approx(_brute_sign_p(6, 4))
+    t = res[1.0]
+    assert (t["targets"], t["ties"], t["sign_test_p"], t["clear_gain"]) == (10, 10, 1.0, False)
+    # another baseline: the worse setting then is the better one
+    flip = {c["setting"]["control"]: c for c in paired_comparison(runs, {"control": 0.1})}
+    assert flip[0.03]["median_diff_mm"] == pytest.approx(1.0) and not flip[0.03]["clear_gain"]
+    with pytest.raises(ValueError, match=r'baseline setting \{"control": 9.0\} is not among'):
+        paired_comparison(runs, {"control": 9.0})
+
+
+def test_replicate_spread_groups_a_motions_scenes():
+    assert motion_of("tune_reversal") == "tune_reversal"
+    assert motion_of("tune_reversal_r2") == "tune_reversal"
+    names = ["a", "a_r1", "a_r2", "b", "b_r1", "b_r2", "c"]
+    runs = _runs({0.03: [1.0, 2.0, 4.0, 5.0, 5.5, 6.0, 9.0]}, names=names)
+    (s,) = replicate_spread(runs)
+    assert (s["motions"], s["scenes_per_motion"]) == (2, 3)  # "c" has no replicate
+    assert s["max_range_mm"] == pytest.approx(3.0) and s["max_range_motion"] == "a"
+    assert s["median_range_mm"] == pytest.approx((3.0 + 1.0) / 2)
+    assert s["median_std_mm"] == pytest.approx(np.median([np.std([1, 2, 4], ddof=1),
+                                                          np.std([5, 5.5, 6], ddof=1)]))
+    assert replicate_spread(_runs({0.03: [1.0, 2.0]})) == []
+
+
+def test_tuning_replicates_are_the_tuning_motions_in_other_scenes():
+    assert len(TUNING_REPLICATES) == 2 * len(TUNING_SET)
+    assert suite_specs("replicates") == list(TUNING_REPLICATES)
+    assert not {s.name for s in TUNING_REPLICATES} & {s.name for s in suite_specs("all")}
+    base = {s.name: s for s in TUNING_SET}
+    eval_seeds = {s.seed for s in EVAL_SUITE}
+    for s in TUNING_REPLICATES:
+        b = base[s.replicate_of]
+        assert s.name.startswith(b.name + "_r") and motion_of(s.name) == b.name
+        assert (s.family, s.direction, s.params, s.a_max, s.split) == (
+            b.family, b.direction, b.params, b.a_max, "tuning")
+        assert s.width in DESIGN_WIDTHS and s.width != b.width
+        assert s.seed not in eval_seeds | {t.seed for t in TUNING_SET}
+        assert spec_folder(s) == "tuning_replicates" and spec_folder(b) == "tuning"
+    for b in TUNING_SET:  # the two replicates of a motion differ from each other too
+        r1, r2 = (s for s in TUNING_REPLICATES if s.replicate_of == b.name)
+        assert r1.width != r2.width and r1.seed != r2.seed
+    with pytest.raises(TargetError, match="only tuning motions are replicated"):
+        replicate(EVAL_SUITE[0], 1)
+    with pytest.raises(TargetError, match="split must be 'eval', 'tuning', 'all' or "
+                       "'replicates', got 'x'"):
+        suite_specs("x")
+
+
+def _write_sweep(path, runs, **fields):
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "tuning.json").write_text(json.dumps({**fields, "runs": runs}))
+    return path
+
+
+def test_tuning_report_merges_sweeps_and_refuses_mixed_models(tmp_path, capsys):
+    from gran_ddp.tuning_report_cli import main
+
+    base = [5.0, 7.0, 3.0, 9.0, 4.0, 6.0]
+    runs = _runs({0.03: base, 0.1: [a - 0.5 for a in base]})
+    a = _write_sweep(tmp_path / "a", runs[:9], model="models/m")
+    b = _write_sweep(tmp_path / "b", runs[6:], model="models/m")  # overlaps a by 3 runs
+    out = tmp_path / "out"
+    assert main(["--sweeps", str(a), str(b / "tuning.json"), "--baseline", "control=0.03",
+                 "--out", str(out)]) == 0
+    data = json.loads((out / "tuning.json").read_text())
+    assert len(data["runs"]) == 12 and data["model"] == "models/m"
+    (c,) = data["paired"]
+    assert (c["better"], c["worse"], c["median_diff_mm"]) == (6, 0, pytest.approx(-0.5))
+    assert "| 6 / 0 / 0 |" in (out / "tuning.md").read_text()
+    assert "p = 0.031" in capsys.readouterr().out
+    # a run whose A-D differs between two sweeps: not the same code or model
+    bad = [dict(r) for r in runs[6:]]
+    bad[0]["A_D_mm"] += 1.0
+    c2 = _write_sweep(tmp_path / "c", bad, model="models/m")
+    assert main(["--sweeps", str(a), str(c2), "--out", str(out)]) == 2
+    assert "not the same code or model" in capsys.readouterr().err
+    d = _write_sweep(tmp_path / "d", runs, model="models/other")
+    assert main(["--sweeps", str(a), str(d), "--out", str(out)]) == 2
+    assert "different models" in capsys.readouterr().err
+    e = _write_sweep(tmp_path / "e", runs, model="models/m", model_sha256="1" * 64)
+    f = _write_sweep(tmp_path / "f", runs, model="models/m", model_sha256="2" * 64)
+    assert main(["--sweeps", str(e), str(f), "--out", str(out)]) == 2
+    assert "different models (model_sha256" in capsys.readouterr().err
+    assert main(["--sweeps", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "no tuning.json there" in capsys.readouterr().err
+    g = _write_sweep(tmp_path / "g", [{"setting": {}, "target": "t0", "mode": "mpc"}],
+                     model="models/m")
+    assert main(["--sweeps", str(g), "--out", str(out)]) == 2
+    assert "run 0 lacks ['A_D_mm', 'final_box_speed']" in capsys.readouterr().err
+    assert main(["--sweeps", str(a), "--baseline", "control", "--out", str(out)]) == 2
+    assert "must be NAME=VALUE" in capsys.readouterr().err
+    assert math.isfinite(data["paired"][0]["sign_test_p"])
