@@ -199,9 +199,10 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def statistics_markdown(paired: list[dict[str, Any]], spread: list[dict[str, Any]]) -> list[str]:
-    """Markdown lines of the paired comparison and the replicate spread
-    (gran_ddp.tuning_stats); empty when there is neither."""
+def statistics_markdown(paired: list[dict[str, Any]], spread: list[dict[str, Any]],
+                        consistency: list[dict[str, Any]] | None = None) -> list[str]:
+    """Markdown lines of the paired comparison, the replicate spread and the scene
+    consistency (gran_ddp.tuning_stats); empty when there is none of them."""
     lines: list[str] = []
     if paired:
         lines += ["", "Paired against the baseline setting, target by target (difference = "
@@ -229,12 +230,26 @@ def statistics_markdown(paired: list[dict[str, Any]], spread: list[dict[str, Any
                          f"{r['scenes_per_motion']} | {r['median_range_mm']:.2f} | "
                          f"{r['max_range_mm']:.2f} ({r['max_range_motion']}) | "
                          f"{r['median_std_mm']:.2f} |")
+    if consistency:
+        lines += ["", "Is \"no worse than open loop\" a property of the motion? Motions whose "
+                  "scenes all agree on it, against the count expected if every scene were an "
+                  "independent draw with the overall rate q; last column: the chance of "
+                  "\"no worse on >= 90 %\" of a 16-target suite for such draws.", "",
+                  "| setting | mode | motions (scenes) | no worse, rate q | consistent motions "
+                  "| expected if independent | chance of >= 90 % of 16 |",
+                  "|---|---|---|---|---|---|---|"]
+        for c in consistency:
+            lines.append(f"| {c['setting']} | {c['mode']} | {c['motions']} ({c['scenes']}) | "
+                         f"{c['no_worse_rate']:.2f} | {c['consistent']} | "
+                         f"{c['expected_if_independent']:.1f} | "
+                         f"{c['chance_90pct_of_suite']:.3f} |")
     return lines
 
 
 def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]],
              paired: list[dict[str, Any]] | None = None,
-             spread: list[dict[str, Any]] | None = None) -> str:
+             spread: list[dict[str, Any]] | None = None,
+             consistency: list[dict[str, Any]] | None = None) -> str:
     """The sweep as Markdown: per setting and mode, the paired comparison and replicate
     spread when given, then every run."""
     lines = ["# Planner weight sweep on the tuning targets", "",
@@ -250,7 +265,7 @@ def markdown(summary: list[dict[str, Any]], runs: list[dict[str, Any]],
                      f"{fmt(s['median_A_D_mm'])} | {fmt(s['worst_A_D_mm'])} | "
                      f"{fmt4(s['max_final_speed'])} | "
                      f"{s['no_worse_than_open_loop'] or '-'} |")
-    lines += statistics_markdown(paired or [], spread or [])
+    lines += statistics_markdown(paired or [], spread or [], consistency)
     lines += ["", "| setting | target | mode | A-D [mm] | final speed [m/s] | box x [m] | "
               "max abs(u) | s |", "|---|---|---|---|---|---|---|---|"]
     for r in runs:
@@ -339,11 +354,15 @@ def report(runs: list[dict[str, Any]], baseline: dict | None = None,
     """tuning.json content of ``runs``: ``fields`` (model, grid, ...), the per-setting
     summary, the paired comparison against ``baseline`` (default: the first run's setting)
     and the replicate spread (gran_ddp.tuning_stats), and the runs."""
-    from gran_ddp.tuning_stats import paired_comparison, replicate_spread
+    from gran_ddp.tuning_stats import paired_comparison, replicate_spread, scene_consistency
 
+    modes = {r["mode"] for r in runs}
+    consistency = [c for m in ("feedback", "mpc") if m in modes and "open_loop" in modes
+                   for c in scene_consistency(runs, m)]
     return {**fields, "summary": summarise(runs),
             "paired": paired_comparison(runs, baseline),
-            "replicate_spread": replicate_spread(runs), "runs": runs}
+            "replicate_spread": replicate_spread(runs), "scene_consistency": consistency,
+            "runs": runs}
 
 
 def write_report(out: str | Path, data: dict[str, Any]) -> None:
@@ -352,4 +371,5 @@ def write_report(out: str | Path, data: dict[str, Any]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "tuning.json", data)
     (out / "tuning.md").write_text(markdown(data["summary"], data["runs"], data["paired"],
-                                            data["replicate_spread"]))
+                                            data["replicate_spread"],
+                                            data.get("scene_consistency")))

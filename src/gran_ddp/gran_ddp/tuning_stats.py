@@ -14,7 +14,11 @@ same targets, so settings are compared *paired*, target by target:
 - :func:`replicate_spread`: for targets that are replicates of one motion (names
   ``<motion>_r<k>``, gran_ddp.target_suite.TUNING_REPLICATES) the spread of A-D across the
   replicates of each motion at one setting and mode: how far the scene alone (block jitter,
-  box width) moves a closed loop's result.
+  box width) moves a closed loop's result;
+- :func:`scene_consistency`: whether "mode X is no worse than open loop" on a motion holds in
+  all of its scenes or flips between them, against the count expected if every scene were an
+  independent draw with the overall rate q, and :func:`share_chance`, the chance of
+  "no worse on >= 90 % of n targets" for such draws.
 
 A run is a dict with at least ``setting`` (dict), ``target`` (name), ``mode`` and ``A_D_mm``
 (runs with ``error`` are skipped), as in tuning.json.
@@ -30,7 +34,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["bootstrap_median_ci", "motion_of", "paired_comparison", "replicate_spread",
-           "sign_test_p"]
+           "scene_consistency", "share_chance", "sign_test_p"]
 
 TIE_MM = 1e-6  # |difference| at or below this [mm] is a tie (identical runs differ by 0)
 _REPLICATE = re.compile(r"^(?P<motion>.+)_r(?P<k>\d+)$")
@@ -147,4 +151,49 @@ def replicate_spread(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     "median_range_mm": float(np.median(ranges)),
                     "max_range_mm": float(ranges.max()), "max_range_motion": worst,
                     "median_std_mm": float(np.median(stds))})
+    return out
+
+
+def share_chance(q: float, n: int, share: float = 0.9) -> float:
+    """P(at least ceil(share n) successes of n independent trials of probability q)."""
+    if not (0.0 <= q <= 1.0) or n < 1 or not (0.0 < share <= 1.0):
+        raise ValueError(f"q = {q} must lie in [0, 1], n = {n} >= 1, share = {share} in "
+                         "(0, 1]")
+    k0 = math.ceil(share * n - 1e-12)
+    return float(sum(math.comb(n, k) * q ** k * (1.0 - q) ** (n - k) for k in range(k0, n + 1)))
+
+
+def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "open_loop",
+                      suite_size: int = 16) -> list[dict[str, Any]]:
+    """Per setting: over the motions with >= 2 scenes where both ``mode`` and ``against``
+    ran, how many keep the sign of "``mode`` no worse than ``against``" in every scene
+    (``consistent``), the overall rate ``q`` of "no worse" over all those scenes, the number
+    expected consistent if each scene were an independent draw of rate q (sum over motions
+    of q^k + (1 - q)^k, k its scenes), and ``share_chance(q, suite_size)``: the chance that
+    such draws give "no worse on >= 90 %" of a suite of ``suite_size`` targets."""
+    groups: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for r in runs:
+        if "error" in r or r["mode"] not in (mode, against):
+            continue
+        g = groups.setdefault(_key(r["setting"]), {})
+        g.setdefault(motion_of(r["target"]), {}).setdefault(r["target"], {})[r["mode"]] = \
+            float(r["A_D_mm"])
+    out = []
+    for s, motions in groups.items():
+        signs = {}
+        for m, scenes in motions.items():
+            pairs = [v for v in scenes.values() if mode in v and against in v]
+            if len(pairs) >= 2:
+                signs[m] = [v[mode] <= v[against] + 1e-9 for v in pairs]
+        if not signs:
+            continue
+        flat = [x for v in signs.values() for x in v]
+        q = sum(flat) / len(flat)
+        expected = sum(q ** len(v) + (1.0 - q) ** len(v) for v in signs.values())
+        out.append({"setting": json.loads(s), "mode": mode, "against": against,
+                    "motions": len(signs), "scenes": len(flat), "no_worse_rate": q,
+                    "consistent": sum(all(v) or not any(v) for v in signs.values()),
+                    "expected_if_independent": expected,
+                    "suite_size": suite_size,
+                    "chance_90pct_of_suite": share_chance(q, suite_size)})
     return out

@@ -29,6 +29,8 @@ from gran_ddp.tuning_stats import (
     motion_of,
     paired_comparison,
     replicate_spread,
+    scene_consistency,
+    share_chance,
     sign_test_p,
 )
 
@@ -114,6 +116,32 @@ def test_replicate_spread_groups_a_motions_scenes():
     assert s["median_std_mm"] == pytest.approx(np.median([np.std([1, 2, 4], ddof=1),
                                                           np.std([5, 5.5, 6], ddof=1)]))
     assert replicate_spread(_runs({0.03: [1.0, 2.0]})) == []
+
+
+def test_share_chance_is_the_binomial_tail():
+    assert share_chance(1.0, 16) == 1.0 and share_chance(0.0, 16) == 0.0
+    # >= 90 % of 16 is >= 15 of 16: 16 q^15 (1 - q) + q^16
+    q = 0.67
+    assert share_chance(q, 16) == pytest.approx(16 * q ** 15 * (1 - q) + q ** 16)
+    assert share_chance(0.5, 10, share=0.5) == pytest.approx(
+        sum(math.comb(10, k) for k in range(5, 11)) / 1024)
+    with pytest.raises(ValueError, match="q = 1.5 must lie in"):
+        share_chance(1.5, 16)
+
+
+def test_scene_consistency_counts_motions_whose_scenes_agree():
+    names = ["a", "a_r1", "b", "b_r1", "c", "c_r1"]
+    runs = []
+    for mode, ads in {"open_loop": [5, 5, 5, 5, 5, 5],
+                      "feedback": [4, 4, 6, 6, 4, 6]}.items():  # a: both better, b: both
+        for name, ad in zip(names, ads):                       # worse, c: one of each
+            runs.append({"setting": {}, "target": name, "mode": mode, "A_D_mm": float(ad)})
+    (c,) = scene_consistency(runs, "feedback")
+    assert (c["motions"], c["scenes"], c["consistent"]) == (3, 6, 2)
+    assert c["no_worse_rate"] == pytest.approx(0.5)
+    assert c["expected_if_independent"] == pytest.approx(3 * (0.25 + 0.25))
+    assert c["chance_90pct_of_suite"] == pytest.approx(share_chance(0.5, 16))
+    assert scene_consistency(runs[:1], "feedback") == []
 
 
 def test_tuning_replicates_are_the_tuning_motions_in_other_scenes():
