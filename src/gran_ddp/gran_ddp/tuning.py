@@ -177,12 +177,19 @@ def model_hash(model_dir: str | Path) -> str:
     return h.hexdigest()
 
 
-def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def summarise(runs: list[dict[str, Any]],
+              open_loop_setting: dict | None = None) -> list[dict[str, Any]]:
     """Per (setting, mode): runs ok, median / worst A-D [mm], max final box speed [m/s],
-    and the share of targets with A-D no worse than open loop of the same setting."""
+    and the share of targets with A-D no worse than open loop of the same setting (or, given
+    ``open_loop_setting``, of the open-loop runs of that setting for every setting)."""
     key = lambda r: json.dumps(r["setting"], sort_keys=True)  # noqa: E731
+    ol_key = None if open_loop_setting is None else json.dumps(open_loop_setting,
+                                                               sort_keys=True)
     ol = {(key(r), r["target"]): r["A_D_mm"] for r in runs
           if r["mode"] == "open_loop" and "error" not in r}
+    if ol_key is not None:
+        ol = {(k, t): v for (s, t), v in ol.items() if s == ol_key
+              for k in {key(r) for r in runs}}
     out = []
     for (k, mode), group in itertools.groupby(
             sorted(runs, key=lambda r: (key(r), r["mode"])), key=lambda r: (key(r), r["mode"])):
@@ -350,16 +357,20 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
 
 
 def report(runs: list[dict[str, Any]], baseline: dict | None = None,
-           **fields: Any) -> dict[str, Any]:
+           open_loop_setting: dict | None = None, **fields: Any) -> dict[str, Any]:
     """tuning.json content of ``runs``: ``fields`` (model, grid, ...), the per-setting
-    summary, the paired comparison against ``baseline`` (default: the first run's setting)
-    and the replicate spread (gran_ddp.tuning_stats), and the runs."""
+    summary, the paired comparison against ``baseline`` (default: the first run's setting),
+    the replicate spread and the scene consistency of feedback and MPC against open loop
+    (gran_ddp.tuning_stats; open loop of the same setting, or of ``open_loop_setting``), and
+    the runs."""
     from gran_ddp.tuning_stats import paired_comparison, replicate_spread, scene_consistency
 
     modes = {r["mode"] for r in runs}
     consistency = [c for m in ("feedback", "mpc") if m in modes and "open_loop" in modes
-                   for c in scene_consistency(runs, m)]
-    return {**fields, "summary": summarise(runs),
+                   for c in scene_consistency(runs, m, against_setting=open_loop_setting)]
+    if open_loop_setting is not None:
+        fields["open_loop_setting"] = open_loop_setting
+    return {**fields, "summary": summarise(runs, open_loop_setting),
             "paired": paired_comparison(runs, baseline),
             "replicate_spread": replicate_spread(runs), "scene_consistency": consistency,
             "runs": runs}

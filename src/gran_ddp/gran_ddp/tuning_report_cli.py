@@ -72,8 +72,9 @@ def merge(sweeps: list[dict[str, Any]], names: list[str]) -> tuple[list[dict], d
                   sorted(map(str, models)), "model_sha256": next(iter(shas), None)}
 
 
-def parse_baseline(items: list[str] | None) -> dict[str, float] | None:
-    """``["mpc_control_weight=0.03"]`` -> {"mpc_control_weight": 0.03}; None for none."""
+def parse_setting(items: list[str] | None, flag: str = "--baseline") -> dict[str, float] | None:
+    """``["mpc_control_weight=0.03"]`` -> {"mpc_control_weight": 0.03}; None for none;
+    ValueError naming ``flag`` and the bad item."""
     if not items:
         return None
     out = {}
@@ -84,7 +85,7 @@ def parse_baseline(items: list[str] | None) -> dict[str, float] | None:
         except ValueError:
             sep = ""
         if not sep or not name:
-            raise ValueError(f"--baseline {item!r} must be NAME=VALUE with a number")
+            raise ValueError(f"{flag} {item!r} must be NAME=VALUE with a number")
     return out
 
 
@@ -96,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline", nargs="*",
                    help="NAME=VALUE of the setting the others are compared with (default: "
                         "the first run's setting)")
+    p.add_argument("--open-loop-setting", nargs="*", default=None, metavar="NAME=VALUE",
+                   help="compare every setting's feedback / MPC runs with the open-loop runs "
+                        "of this setting (no NAME=VALUE: the defaults' setting {}), e.g. "
+                        "when the MPC sweep swept only MPC; default: the same setting's")
     p.add_argument("--out", required=True, help="directory for tuning.json and tuning.md")
     args = p.parse_args(argv)
     from gran_ddp.tuning import report, write_report
@@ -105,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         runs, identity = merge(sweeps, args.sweeps)
         if not runs:
             raise ValueError("the sweeps hold no runs")
-        data = report(runs, parse_baseline(args.baseline), **identity,
+        ol = (None if args.open_loop_setting is None
+              else parse_setting(args.open_loop_setting, "--open-loop-setting") or {})
+        data = report(runs, parse_setting(args.baseline), ol, **identity,
                       sweeps=list(args.sweeps),
                       command="tuning_report " + " ".join(sys.argv[1:] if argv is None
                                                           else argv))

@@ -164,20 +164,33 @@ def share_chance(q: float, n: int, share: float = 0.9) -> float:
 
 
 def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "open_loop",
-                      suite_size: int = 16) -> list[dict[str, Any]]:
+                      suite_size: int = 16,
+                      against_setting: dict | None = None) -> list[dict[str, Any]]:
     """Per setting: over the motions with >= 2 scenes where both ``mode`` and ``against``
     ran, how many keep the sign of "``mode`` no worse than ``against``" in every scene
     (``consistent``), the overall rate ``q`` of "no worse" over all those scenes, the number
     expected consistent if each scene were an independent draw of rate q (sum over motions
     of q^k + (1 - q)^k, k its scenes), and ``share_chance(q, suite_size)``: the chance that
-    such draws give "no worse on >= 90 %" of a suite of ``suite_size`` targets."""
+    such draws give "no worse on >= 90 %" of a suite of ``suite_size`` targets.
+    ``against_setting``: compare every setting's ``mode`` runs with the ``against`` runs of
+    this one setting (e.g. the defaults' open loop beside an MPC-only sweep) instead of the
+    same setting's."""
     groups: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    ref: dict[str, float] = {}
+    if against_setting is not None:
+        ref = {r["target"]: float(r["A_D_mm"]) for r in runs
+               if "error" not in r and r["mode"] == against
+               and _key(r["setting"]) == _key(against_setting)}
     for r in runs:
         if "error" in r or r["mode"] not in (mode, against):
             continue
+        if against_setting is not None and r["mode"] == against:
+            continue  # taken from ref, once per setting below
         g = groups.setdefault(_key(r["setting"]), {})
-        g.setdefault(motion_of(r["target"]), {}).setdefault(r["target"], {})[r["mode"]] = \
-            float(r["A_D_mm"])
+        scene = g.setdefault(motion_of(r["target"]), {}).setdefault(r["target"], {})
+        scene[r["mode"]] = float(r["A_D_mm"])
+        if r["target"] in ref:
+            scene[against] = ref[r["target"]]
     out = []
     for s, motions in groups.items():
         signs = {}

@@ -135,13 +135,27 @@ def test_scene_consistency_counts_motions_whose_scenes_agree():
     for mode, ads in {"open_loop": [5, 5, 5, 5, 5, 5],
                       "feedback": [4, 4, 6, 6, 4, 6]}.items():  # a: both better, b: both
         for name, ad in zip(names, ads):                       # worse, c: one of each
-            runs.append({"setting": {}, "target": name, "mode": mode, "A_D_mm": float(ad)})
+            runs.append({"setting": {}, "target": name, "mode": mode, "A_D_mm": float(ad),
+                         "final_box_speed": 0.01})
     (c,) = scene_consistency(runs, "feedback")
     assert (c["motions"], c["scenes"], c["consistent"]) == (3, 6, 2)
     assert c["no_worse_rate"] == pytest.approx(0.5)
     assert c["expected_if_independent"] == pytest.approx(3 * (0.25 + 0.25))
     assert c["chance_90pct_of_suite"] == pytest.approx(share_chance(0.5, 16))
     assert scene_consistency(runs[:1], "feedback") == []
+    # MPC swept alone (another setting's key): compared with the defaults' open loop
+    mpc = [{"setting": {"mpc_control_weight": 0.1}, "target": n, "mode": "mpc",
+            "A_D_mm": 4.0, "final_box_speed": 0.01} for n in names]
+    assert scene_consistency(runs + mpc, "mpc") == []
+    (m,) = scene_consistency(runs + mpc, "mpc", against_setting={})
+    assert m["setting"] == {"mpc_control_weight": 0.1}
+    assert (m["consistent"], m["no_worse_rate"]) == (3, 1.0)
+    from gran_ddp.tuning import summarise
+    rows = {(json.dumps(r["setting"]), r["mode"]): r
+            for r in summarise(runs + mpc, open_loop_setting={})}
+    assert rows[(json.dumps({"mpc_control_weight": 0.1}), "mpc")][
+        "no_worse_than_open_loop"] == "6/6"
+    assert rows[(json.dumps({}), "feedback")]["no_worse_than_open_loop"] == "3/6"
 
 
 def test_tuning_replicates_are_the_tuning_motions_in_other_scenes():
@@ -210,5 +224,7 @@ def test_tuning_report_merges_sweeps_and_refuses_mixed_models(tmp_path, capsys):
     assert main(["--sweeps", str(g), "--out", str(out)]) == 2
     assert "run 0 lacks ['A_D_mm', 'final_box_speed']" in capsys.readouterr().err
     assert main(["--sweeps", str(a), "--baseline", "control", "--out", str(out)]) == 2
-    assert "must be NAME=VALUE" in capsys.readouterr().err
+    assert "--baseline 'control' must be NAME=VALUE" in capsys.readouterr().err
+    assert main(["--sweeps", str(a), "--open-loop-setting", "x=y", "--out", str(out)]) == 2
+    assert "--open-loop-setting 'x=y' must be NAME=VALUE" in capsys.readouterr().err
     assert math.isfinite(data["paired"][0]["sign_test_p"])
