@@ -49,11 +49,11 @@ def merge(sweeps: list[dict[str, Any]], names: list[str]) -> tuple[list[dict], d
     shas = {s.get("model_sha256") for s in sweeps} - {None}
     if len(shas) > 1:
         raise ValueError(f"the sweeps ran different models (model_sha256 {sorted(shas)})")
-    if not shas:
+    if any(s.get("model_sha256") is None for s in sweeps):
         paths = {s.get("model") for s in sweeps}
         if len(paths) > 1:
             raise ValueError(f"the sweeps name different models {sorted(map(str, paths))} and "
-                             "record no model_sha256 to tell they are the same")
+                             "not all record a model_sha256 to tell they are the same")
     seen: dict[str, tuple[dict, str]] = {}
     runs = []
     for sweep, name in zip(sweeps, names):

@@ -217,6 +217,8 @@ def test_tuning_report_merges_sweeps_and_refuses_mixed_models(tmp_path, capsys):
     f = _write_sweep(tmp_path / "f", runs, model="models/m", model_sha256="2" * 64)
     assert main(["--sweeps", str(e), str(f), "--out", str(out)]) == 2
     assert "different models (model_sha256" in capsys.readouterr().err
+    assert main(["--sweeps", str(e), str(d), "--out", str(out)]) == 2  # one without a hash
+    assert "not all record a model_sha256" in capsys.readouterr().err
     assert main(["--sweeps", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "no tuning.json there" in capsys.readouterr().err
     g = _write_sweep(tmp_path / "g", [{"setting": {}, "target": "t0", "mode": "mpc"}],
