@@ -281,14 +281,17 @@ def test_held_layer_rests_in_the_box_with_the_exact_svd(material):
     solver.svd = "exact" the top layer drifts by < 1e-3 mm in 1.5 s (measured 2e-4 mm NGF,
     1e-4 mm DP; any particle < 0.01 mm). With "taichi" (ti.svd drops shear stretches below
     1e-5, the 15 Pa near the surface that hold it) it creeps downstream: NGF 0.37 mm mean,
-    0.94 mm max; DP 0.03 / 0.33 mm (24 Dec)."""
+    0.94 mm max; DP 0.03 / 0.33 mm (24 Dec, AVX2-only AMD EPYC). How far it creeps depends on
+    the host's arithmetic (an AVX-512 AMD EPYC, 24 Dec: NGF 0.090 mm mean, 0.59 mm max), so
+    the check of the ti.svd creep asks for 20x the exact bound in the mean (0.02 mm) and
+    0.1 mm for some particle: what no creep-free solver gives, on either host."""
     mean, worst = held_layer_drift(material, "exact")
     assert abs(mean) < 1e-6 and worst < 2e-5, (
         f"{material}, exact SVD: top layer drift {mean * 1e3:.4f} mm, any particle "
         f"{worst * 1e3:.4f} mm in 1.5 s at 0.15 g")
     if material == "ngf":
         mean_ti, worst_ti = held_layer_drift(material, "taichi")
-        assert mean_ti < -1e-4, (
+        assert mean_ti < -2e-5 and worst_ti > 1e-4, (
             f"ti.svd no longer makes the held NGF layer creep (mean drift "
             f"{mean_ti * 1e3:.4f} mm, max {worst_ti * 1e3:.4f} mm): revisit solver.svd")
 
