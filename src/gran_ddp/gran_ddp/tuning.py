@@ -316,6 +316,8 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
     out = Path(out)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
+    from gran_sim.version import host_signature  # no Taichi import
+
     identity = {"model": str(model_dir), "model_sha256": model_hash(model_dir)}
     sweep_file = runs_dir / "sweep.json"
     if sweep_file.exists():
@@ -351,7 +353,8 @@ def run_sweep(model_dir: str | Path, targets: Sequence[str | Path], grid: list[d
             engine.close()
     runs = [done[i] for i in range(len(tasks))]
     data = report(runs, model=str(model_dir), model_sha256=identity["model_sha256"],
-                  targets=[str(f) for f in files], grid=grid, modes=list(modes))
+                  hosts=[host_signature()], targets=[str(f) for f in files], grid=grid,
+                  modes=list(modes))
     write_report(out, data)
     return data
 

@@ -9,8 +9,9 @@ setting and mode, every setting against ``--baseline`` target by target (sign te
 bootstrap interval, gran_ddp.tuning_stats), the spread across a motion's replicates.
 Sweeps of different models are refused (their model_sha256, or without one their model
 path, must agree), and so is a (setting, target, mode) whose A-D differs between two sweeps
-(the loops are deterministic: the same run gives the same bits). Exit status 0 done, 2 bad
-input.
+(the loops are deterministic: the same run gives the same bits on one host kind). Sweeps of
+several host kinds (tuning.json "hosts") are merged with a warning: there a paired
+difference includes the host's rounding. Exit status 0 done, 2 bad input.
 """
 from __future__ import annotations
 
@@ -54,22 +55,44 @@ def merge(sweeps: list[dict[str, Any]], names: list[str]) -> tuple[list[dict], d
         if len(paths) > 1:
             raise ValueError(f"the sweeps name different models {sorted(map(str, paths))} and "
                              "not all record a model_sha256 to tell they are the same")
-    seen: dict[str, tuple[dict, str]] = {}
+    seen: dict[str, tuple[dict, str, list]] = {}
     runs = []
     for sweep, name in zip(sweeps, names):
         for r in sweep["runs"]:
             key = json.dumps([r["setting"], r["target"], r["mode"]], sort_keys=True)
             if key in seen:
-                first, where = seen[key]
+                first, where, hosts = seen[key]
                 if "error" not in r and "error" not in first and r["A_D_mm"] != first["A_D_mm"]:
+                    if hosts and sweep.get("hosts"):
+                        why = ("other host kinds, which round differently"
+                               if hosts != sweep["hosts"] else "not the same code or model")
+                    else:
+                        why = "not the same code, model or host kind"
                     raise ValueError(f"run {key} gives A-D {first['A_D_mm']} mm in {where} and "
-                                     f"{r['A_D_mm']} mm in {name}: not the same code or model")
+                                     f"{r['A_D_mm']} mm in {name}: {why}; give one of them")
                 continue
-            seen[key] = (r, name)
+            seen[key] = (r, name, sweep.get("hosts", []))
             runs.append(r)
     models = {s.get("model") for s in sweeps}
+    hosts = sorted({h for s in sweeps for h in s.get("hosts", [])})
     return runs, {"model": sorted(map(str, models))[0] if len(models) == 1 else
-                  sorted(map(str, models)), "model_sha256": next(iter(shas), None)}
+                  sorted(map(str, models)), "model_sha256": next(iter(shas), None),
+                  "hosts": hosts,
+                  "sweeps_without_host": [n for s, n in zip(sweeps, names)
+                                          if not s.get("hosts")]}
+
+
+def host_warning(identity: dict) -> str | None:
+    """A warning when the merged sweeps ran on more than one host kind, or some do not say:
+    the same closed loop on another CPU kind rounds differently (gran_sim.version
+    .host_signature), so runs of two hosts compare like two scenes, not bit for bit."""
+    hosts, unknown = identity["hosts"], identity["sweeps_without_host"]
+    if len(hosts) > 1 or (hosts and unknown):
+        return (f"the sweeps ran on {len(hosts)} host kind(s) {hosts}"
+                + (f" and {unknown} record none" if unknown else "")
+                + ": a paired difference between runs of two hosts includes the host's "
+                  "rounding, not only the setting")
+    return None
 
 
 def parse_setting(items: list[str] | None, flag: str = "--baseline") -> dict[str, float] | None:
@@ -110,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         runs, identity = merge(sweeps, args.sweeps)
         if not runs:
             raise ValueError("the sweeps hold no runs")
+        warning = host_warning(identity)
+        if warning:
+            print(f"tuning_report: warning: {warning}", file=sys.stderr)
         ol = (None if args.open_loop_setting is None
               else parse_setting(args.open_loop_setting, "--open-loop-setting") or {})
         data = report(runs, parse_setting(args.baseline), ol, **identity,

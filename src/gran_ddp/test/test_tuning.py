@@ -189,6 +189,8 @@ def test_sweep_writes_its_files_and_refuses_evaluation_targets(setup, tmp_path):
     assert pair["median_diff_mm"] == pytest.approx(ads[1] - ads[0])
     assert pair["targets"] == 1 and not pair["clear_gain"]
     assert on_disk["replicate_spread"] == [] and len(on_disk["model_sha256"]) == 64
+    from gran_sim.version import host_signature
+    assert on_disk["hosts"] == [host_signature()]
     assert "| {'control': 0.01} | {'control': 0.1} | open_loop | 1 |" in md
 
 

@@ -209,7 +209,7 @@ def test_tuning_report_merges_sweeps_and_refuses_mixed_models(tmp_path, capsys):
     bad[0]["A_D_mm"] += 1.0
     c2 = _write_sweep(tmp_path / "c", bad, model="models/m")
     assert main(["--sweeps", str(a), str(c2), "--out", str(out)]) == 2
-    assert "not the same code or model" in capsys.readouterr().err
+    assert "not the same code, model or host kind" in capsys.readouterr().err
     d = _write_sweep(tmp_path / "d", runs, model="models/other")
     assert main(["--sweeps", str(a), str(d), "--out", str(out)]) == 2
     assert "different models" in capsys.readouterr().err
@@ -219,6 +219,18 @@ def test_tuning_report_merges_sweeps_and_refuses_mixed_models(tmp_path, capsys):
     assert "different models (model_sha256" in capsys.readouterr().err
     assert main(["--sweeps", str(e), str(d), "--out", str(out)]) == 2  # one without a hash
     assert "not all record a model_sha256" in capsys.readouterr().err
+    h1 = _write_sweep(tmp_path / "h1", runs[:9], model="models/m", hosts=["x86_64/A/avx2"])
+    h2 = _write_sweep(tmp_path / "h2", runs[6:], model="models/m", hosts=["x86_64/A/avx512f"])
+    assert main(["--sweeps", str(h1), str(h2), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the sweeps ran on 2 host kind(s)" in err
+    assert json.loads((out / "tuning.json").read_text())["hosts"] == [
+        "x86_64/A/avx2", "x86_64/A/avx512f"]
+    h3 = _write_sweep(tmp_path / "h3", bad, model="models/m", hosts=["x86_64/A/avx512f"])
+    assert main(["--sweeps", str(h1), str(h3), "--out", str(out)]) == 2
+    assert "other host kinds, which round differently" in capsys.readouterr().err
+    assert main(["--sweeps", str(h1), str(b), "--out", str(out)]) == 0
+    assert "record none" in capsys.readouterr().err
     assert main(["--sweeps", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "no tuning.json there" in capsys.readouterr().err
     g = _write_sweep(tmp_path / "g", [{"setting": {}, "target": "t0", "mode": "mpc"}],
