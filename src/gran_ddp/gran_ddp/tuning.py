@@ -182,21 +182,20 @@ def summarise(runs: list[dict[str, Any]],
     """Per (setting, mode): runs ok, median / worst A-D [mm], max final box speed [m/s],
     and the share of targets with A-D no worse than open loop of the same setting (or, given
     ``open_loop_setting``, of the open-loop runs of that setting for every setting)."""
-    key = lambda r: json.dumps(r["setting"], sort_keys=True)  # noqa: E731
-    ol_key = None if open_loop_setting is None else json.dumps(open_loop_setting,
-                                                               sort_keys=True)
+    from gran_ddp.tuning_stats import no_worse, setting_key
+
+    key = lambda r: setting_key(r["setting"])  # noqa: E731
     ol = {(key(r), r["target"]): r["A_D_mm"] for r in runs
           if r["mode"] == "open_loop" and "error" not in r}
-    if ol_key is not None:
-        ol = {(k, t): v for (s, t), v in ol.items() if s == ol_key
-              for k in {key(r) for r in runs}}
     out = []
     for (k, mode), group in itertools.groupby(
             sorted(runs, key=lambda r: (key(r), r["mode"])), key=lambda r: (key(r), r["mode"])):
         group = list(group)
         ok = [r for r in group if "error" not in r]
         ad = np.array([r["A_D_mm"] for r in ok])
-        vs = [r["A_D_mm"] <= ol[(k, r["target"])] + 1e-9 for r in ok if (k, r["target"]) in ol]
+        ref = k if open_loop_setting is None else setting_key(open_loop_setting)
+        vs = [no_worse(r["A_D_mm"], ol[(ref, r["target"])]) for r in ok
+              if (ref, r["target"]) in ol]
         out.append({"setting": json.loads(k), "mode": mode, "runs_ok": len(ok),
                     "runs": len(group),
                     "median_A_D_mm": float(np.median(ad)) if len(ad) else None,

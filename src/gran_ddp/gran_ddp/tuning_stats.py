@@ -33,15 +33,25 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["bootstrap_median_ci", "motion_of", "paired_comparison", "replicate_spread",
-           "scene_consistency", "share_chance", "sign_test_p"]
+__all__ = ["bootstrap_median_ci", "motion_of", "no_worse", "paired_comparison",
+           "replicate_spread", "scene_consistency", "setting_key", "share_chance",
+           "sign_test_p"]
 
 TIE_MM = 1e-6  # |difference| at or below this [mm] is a tie (identical runs differ by 0)
 _REPLICATE = re.compile(r"^(?P<motion>.+)_r(?P<k>\d+)$")
 
 
-def _key(setting: dict) -> str:
+def setting_key(setting: dict) -> str:
+    """The identity of a sweep setting: its JSON with sorted keys."""
     return json.dumps(setting, sort_keys=True)
+
+
+_key = setting_key
+
+
+def no_worse(ad_mm: float, open_loop_mm: float) -> bool:
+    """A-D no worse than open loop's, up to rounding of the stored values (1e-9 mm)."""
+    return ad_mm <= open_loop_mm + 1e-9
 
 
 def sign_test_p(better: int, worse: int) -> float:
@@ -197,7 +207,7 @@ def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "ope
         for m, scenes in motions.items():
             pairs = [v for v in scenes.values() if mode in v and against in v]
             if len(pairs) >= 2:
-                signs[m] = [v[mode] <= v[against] + 1e-9 for v in pairs]
+                signs[m] = [no_worse(v[mode], v[against]) for v in pairs]
         if not signs:
             continue
         flat = [x for v in signs.values() for x in v]
