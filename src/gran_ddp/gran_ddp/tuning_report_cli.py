@@ -12,6 +12,13 @@ path, must agree), and so is a (setting, target, mode) whose A-D differs between
 (the loops are deterministic: the same run gives the same bits on one host kind). Sweeps of
 several host kinds (tuning.json "hosts") are merged with a warning: there a paired
 difference includes the host's rounding. Exit status 0 done, 2 bad input.
+
+  ros2 run gran_ddp tuning_report --between results/tuning/base_control \
+      results/tuning/exact_control --baseline control=0.03
+
+compares two sweeps instead (nothing written): per mode, over the runs both hold (of the
+``--baseline`` setting only, if given), the median and largest |A-D difference|, e.g. the
+same closed loops on two host kinds (gran_ddp.tuning_stats.run_differences).
 """
 from __future__ import annotations
 
@@ -115,8 +122,11 @@ def parse_setting(items: list[str] | None, flag: str = "--baseline") -> dict[str
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tuning_report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sweeps", nargs="+", required=True,
-                   help="tuning.json files or directories holding one")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--sweeps", nargs="+",
+                      help="tuning.json files or directories holding one")
+    what.add_argument("--between", nargs=2, metavar=("A", "B"),
+                      help="two sweeps: print how far the runs they share differ, per mode")
     p.add_argument("--baseline", nargs="*",
                    help="NAME=VALUE of the setting the others are compared with (default: "
                         "the first run's setting)")
@@ -124,8 +134,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="compare every setting's feedback / MPC runs with the open-loop runs "
                         "of this setting (no NAME=VALUE: the defaults' setting {}), e.g. "
                         "when the MPC sweep swept only MPC; default: the same setting's")
-    p.add_argument("--out", required=True, help="directory for tuning.json and tuning.md")
+    p.add_argument("--out", help="directory for tuning.json and tuning.md (with --sweeps)")
     args = p.parse_args(argv)
+    if args.between:
+        return _between(args.between, args.baseline)
+    if not args.out:
+        p.error("--out is required with --sweeps")
     from gran_ddp.tuning import report, write_report
 
     try:
@@ -153,6 +167,26 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['ci_mm'][1]:+.2f}], p = {c['sign_test_p']:.3f}"
               f"{', clear gain' if c['clear_gain'] else ''}")
     print(f"tuning_report: {len(runs)} runs -> {args.out}/tuning.json")
+    return 0
+
+
+def _between(pair: list[str], baseline: list[str] | None) -> int:
+    from gran_ddp.tuning_stats import run_differences
+
+    try:
+        a, b = (load_sweep(s) for s in pair)
+        rows = run_differences(a["runs"], b["runs"], parse_setting(baseline))
+        if not rows:
+            raise ValueError(f"{pair[0]} and {pair[1]} share no run"
+                             + (f" of setting {' '.join(baseline)}" if baseline else ""))
+    except ValueError as err:
+        print(f"tuning_report: {err}", file=sys.stderr)
+        return 2
+    print(f"hosts: A {a.get('hosts') or 'not recorded'}, B {b.get('hosts') or 'not recorded'}")
+    for r in rows:
+        print(f"{r['mode']:9s} {r['runs']} runs in both, {r['identical']} identical: |A-D(A) - "
+              f"A-D(B)| median {r['median_abs_diff_mm']:.2f} mm, largest "
+              f"{r['max_abs_diff_mm']:.2f} mm ({r['max_target']})")
     return 0
 
 

@@ -18,7 +18,9 @@ same targets, so settings are compared *paired*, target by target:
 - :func:`scene_consistency`: whether "mode X is no worse than open loop" on a motion holds in
   all of its scenes or flips between them, against the count expected if every scene were an
   independent draw with the overall rate q, and :func:`share_chance`, the chance of
-  "no worse on >= 90 % of n targets" for such draws.
+  "no worse on >= 90 % of n targets" for such draws;
+- :func:`run_differences`: the same (setting, target, mode) in two sweeps, e.g. the same loops
+  on two host kinds: per mode the median and largest |A-D difference|.
 
 A run is a dict with at least ``setting`` (dict), ``target`` (name), ``mode`` and ``A_D_mm``
 (runs with ``error`` are skipped), as in tuning.json.
@@ -34,8 +36,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["bootstrap_median_ci", "motion_of", "no_worse", "paired_comparison",
-           "replicate_spread", "scene_consistency", "setting_key", "share_chance",
-           "sign_test_p"]
+           "replicate_spread", "run_differences", "scene_consistency", "setting_key",
+           "share_chance", "sign_test_p"]
 
 TIE_MM = 1e-6  # |difference| at or below this [mm] is a tie (identical runs differ by 0)
 _REPLICATE = re.compile(r"^(?P<motion>.+)_r(?P<k>\d+)$")
@@ -219,4 +221,24 @@ def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "ope
                     "expected_if_independent": expected,
                     "suite_size": suite_size,
                     "chance_90pct_of_suite": share_chance(q, suite_size)})
+    return out
+
+
+def run_differences(runs_a: list[dict[str, Any]], runs_b: list[dict[str, Any]],
+                    setting: dict | None = None) -> list[dict[str, Any]]:
+    """Per mode, the runs that sweeps A and B share (same setting, target and mode; only
+    ``setting`` if given), and how far their A-D lie apart: median and largest |A - B| [mm],
+    the target of the largest, and how many are bit-identical. Failed runs are skipped."""
+    def index(runs):
+        return {(setting_key(r["setting"]), r["target"], r["mode"]): r["A_D_mm"] for r in runs
+                if "error" not in r and (setting is None or r["setting"] == setting)}
+    a, b = index(runs_a), index(runs_b)
+    out = []
+    for mode in sorted({k[2] for k in a.keys() & b.keys()}):
+        keys = sorted(k for k in a.keys() & b.keys() if k[2] == mode)
+        d = np.abs(np.array([a[k] - b[k] for k in keys]))
+        i = int(np.argmax(d))
+        out.append({"mode": mode, "runs": len(keys), "identical": int(np.sum(d == 0.0)),
+                    "median_abs_diff_mm": float(np.median(d)),
+                    "max_abs_diff_mm": float(d[i]), "max_target": keys[i][1]})
     return out

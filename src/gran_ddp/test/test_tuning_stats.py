@@ -242,3 +242,30 @@ def test_tuning_report_merges_sweeps_and_refuses_mixed_models(tmp_path, capsys):
     assert main(["--sweeps", str(a), "--open-loop-setting", "x=y", "--out", str(out)]) == 2
     assert "--open-loop-setting 'x=y' must be NAME=VALUE" in capsys.readouterr().err
     assert math.isfinite(data["paired"][0]["sign_test_p"])
+
+
+def test_between_reports_how_far_two_sweeps_runs_differ(tmp_path, capsys):
+    from gran_ddp.tuning_report_cli import main
+    from gran_ddp.tuning_stats import run_differences
+
+    base = [5.0, 7.0, 3.0, 9.0, 4.0, 6.0]
+    runs = _runs({0.03: base, 0.1: base})
+    moved = [dict(r) for r in runs]
+    for i, r in enumerate(moved):
+        r["A_D_mm"] += [0.0, 0.5, -1.0, 2.0, 0.0, -0.25][i % 6] if r["setting"] == {
+            "control": 0.03} else 0.0
+    (row,) = run_differences(runs, moved, {"control": 0.03})
+    assert (row["runs"], row["identical"]) == (6, 2)
+    assert row["median_abs_diff_mm"] == pytest.approx(0.375)
+    assert (row["max_abs_diff_mm"], row["max_target"]) == (pytest.approx(2.0), "t3")
+    (whole,) = run_differences(runs, moved)  # both settings: the 0.1 runs are identical
+    assert (whole["runs"], whole["identical"]) == (12, 8)
+    a = _write_sweep(tmp_path / "a", runs, model="models/m")
+    b = _write_sweep(tmp_path / "b", moved, model="models/m", hosts=["x86_64/A/avx512f"])
+    assert main(["--between", str(a), str(b), "--baseline", "control=0.03"]) == 0
+    out = capsys.readouterr().out
+    assert "median 0.38 mm, largest 2.00 mm (t3)" in out and "B ['x86_64/A/avx512f']" in out
+    assert main(["--between", str(a), str(b), "--baseline", "control=9"]) == 2
+    assert "share no run of setting control=9" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # --sweeps without --out
+        main(["--sweeps", str(a)])
