@@ -40,24 +40,13 @@ def _reference():
 
 @functools.cache
 def _creep_mm(name: str) -> float:
-    """RMS particle displacement [mm] of the model's cloud after 60 zero commands from rest."""
-    from gran_ddp.planner import initial_state
-    from gran_ddp.targets import Target, load_target
+    """RMS particle displacement [mm] of the model's cloud after 60 zero commands from rest
+    (gran_ddp.own_motion.rest_creep)."""
+    from gran_ddp.own_motion import rest_creep
+    from gran_ddp.targets import load_target
 
     model, system = _reference()
-    t = load_target(name)
-    C1 = model.history + 1
-    box = np.asarray(t.meta["final_box"], dtype=np.float64)
-    rest = Target(name=f"{name}_at_rest", positions=t.positions,
-                  initial_positions=np.repeat(t.positions[None], C1, axis=0),
-                  initial_box=np.tile(box, (C1, 1)), box_width=t.box_width)
-    x0 = initial_state(model, rest)
-    X = system.fast.rollout(x0[None], np.zeros((1, 60, 1)))
-    X = np.asarray(X.detach().cpu().numpy(), dtype=np.float64)[0]
-    L = system.layout
-    first = model.pca.reconstruct(L.unstack(X[0])[0][-1])
-    last = model.pca.reconstruct(L.unstack(X[-1])[0][-1])
-    return 1e3 * float(np.sqrt(np.mean(np.sum((last - first) ** 2, axis=-1))))
+    return 1e3 * rest_creep(model, load_target(name), 1.0, system)
 
 
 @pytest.mark.parametrize("name", PRESETS)

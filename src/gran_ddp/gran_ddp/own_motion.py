@@ -16,6 +16,10 @@ matched by index, frame N = the target frame)::
 :func:`own_motion_trajectory` re-simulates the motion and gives the same error per frame
 against the simulator (where along the motion the model departs from it).
 
+:func:`rest_creep` is a known answer instead: the target cloud (sand that settled, box at
+rest) held as a resting history, zero command; sand at rest in a box at rest stays at rest
+(the simulator's settled layers move < 1 mm/s), so whatever the model's cloud moves is error.
+
 Lengths in m.  The output document ``{"format": FORMAT, "model": id, "targets": {name:
 {"model_vs_target", "model_vs_floor", "steps", "split"}}}`` is read by gran_eval.results.
 """
@@ -32,7 +36,8 @@ from gran_ddp.targets import Target, TargetError, episode_accels, recorded_confi
 
 FORMAT = "gran_ddp.own_motion/1"
 
-__all__ = ["FORMAT", "own_motion_error", "own_motion_errors", "own_motion_trajectory"]
+__all__ = ["FORMAT", "own_motion_error", "own_motion_errors", "own_motion_trajectory",
+           "rest_creep"]
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -100,3 +105,31 @@ def own_motion_errors(model: Any, targets: Sequence[Target],
         row["split"] = target.meta.get("split")
         out[target.name] = row
     return {"format": FORMAT, "model": model.model_id, "targets": out}
+
+
+def rest_creep(model: Any, target: Target, seconds: float = 1.0,
+               system: GranularSystem | None = None) -> float:
+    """RMS particle displacement [m] of the model's reconstructed cloud over ``seconds`` of
+    zero command from rest: the history is ``target.positions`` [P, 2] repeated over the C+1
+    frames (zero velocity), the box at rest at the target's ``meta["final_box"]`` [2] (m).
+    The physical answer is ~0. Raises TargetError when the target records no final box or
+    ``seconds`` is not positive, ValueError from a model that does not fit the target."""
+    if not (np.isfinite(seconds) and seconds > 0):
+        raise TargetError(f"rest_creep: seconds must be > 0, got {seconds}")
+    if "final_box" not in target.meta:
+        raise TargetError(f"target {target.name!r} records no final_box (where the box rests)")
+    target.check(model.pca.num_particles)
+    system = GranularSystem(model) if system is None else system
+    C1 = model.history + 1
+    box = np.asarray(target.meta["final_box"], dtype=np.float64).reshape(2)
+    rest = Target(name=f"{target.name}_at_rest", positions=target.positions,
+                  initial_positions=np.repeat(target.positions[None], C1, axis=0),
+                  initial_box=np.tile(box, (C1, 1)), box_width=target.box_width)
+    steps = max(1, int(round(seconds / float(model.dt))))
+    x0 = initial_state(model, rest)
+    X = system.fast.rollout(x0[None], np.zeros((1, steps, 1)))
+    X = np.asarray(X.detach().cpu().numpy() if hasattr(X, "detach") else X,
+                   dtype=np.float64)[0]
+    first = model.pca.reconstruct(system.layout.unstack(X[0])[0][-1])
+    last = model.pca.reconstruct(system.layout.unstack(X[-1])[0][-1])
+    return float(_rmse(last, first))

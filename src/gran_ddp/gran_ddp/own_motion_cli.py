@@ -25,12 +25,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trajectory", type=int, default=0, metavar="EVERY",
                    help="also re-simulate each motion and print the model's error against the "
                         "simulator every EVERY frames (0: no)")
+    p.add_argument("--at-rest", type=float, default=0.0, metavar="SECONDS",
+                   help="also hold each target cloud at rest (zero velocity, box at rest) and "
+                        "print how far the model moves it in SECONDS of zero command "
+                        "(gran_ddp.own_motion.rest_creep; physical answer ~0; 0: no)")
     args = p.parse_args(argv)
+    if not (args.at_rest >= 0):
+        p.error(f"--at-rest must be >= 0 s, got {args.at_rest}")
 
     import numpy as np
 
     from gran_ddp.granular_system import GranularSystem
-    from gran_ddp.own_motion import own_motion_errors, own_motion_trajectory
+    from gran_ddp.own_motion import own_motion_errors, own_motion_trajectory, rest_creep
     from gran_ddp.targets import TargetError, expand_target_items, load_target
     from gran_model.model_io import ModelLoadError, load_model
 
@@ -42,13 +48,20 @@ def main(argv: list[str] | None = None) -> int:
         targets = [load_target(f) for f in files]
         system = GranularSystem(model)
         doc = own_motion_errors(model, targets, system)
+        if args.at_rest > 0:
+            for t in targets:
+                doc["targets"][t.name]["rest_creep"] = rest_creep(model, t, args.at_rest,
+                                                                  system)
+                doc["targets"][t.name]["rest_seconds"] = args.at_rest
     except (ModelLoadError, TargetError, OSError) as err:
         print(f"own_motion: {err}", file=sys.stderr)
         return 2
     rows = doc["targets"]
     for name, r in rows.items():
         print(f"{name:20s} model vs target {1e3 * r['model_vs_target']:7.2f} mm   "
-              f"vs floor {1e3 * r['model_vs_floor']:7.2f} mm")
+              f"vs floor {1e3 * r['model_vs_floor']:7.2f} mm"
+              + (f"   at rest {1e3 * r['rest_creep']:6.2f} mm in {args.at_rest:g} s"
+                 if "rest_creep" in r else ""))
     if args.trajectory > 0:
         for t in targets:
             try:
@@ -68,6 +81,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {label:6s}" + "".join(fmt.format(v) for v in vals))
     med = float(np.median([r["model_vs_target"] for r in rows.values()]))
     print(f"median model vs target over {len(rows)} targets: {1e3 * med:.2f} mm")
+    if args.at_rest > 0:
+        creep = float(np.median([r["rest_creep"] for r in rows.values()]))
+        print(f"median at rest over {len(rows)} targets: {1e3 * creep:.2f} mm in "
+              f"{args.at_rest:g} s")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(doc, indent=1))

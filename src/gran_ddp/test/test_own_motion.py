@@ -116,3 +116,30 @@ def test_trajectory_re_simulates_the_target(model):
     t.meta.pop("config")
     with pytest.raises(TargetError, match="no simulator config"):
         own_motion_trajectory(model, t)
+
+
+def test_rest_creep_matches_a_plain_subspace_rollout(model, episode):
+    """rest_creep (stacked state, the planner's fast rollout) against the model's own
+    subspace rollout along a box at rest (LearnedModel.rollout_reduced, another code path):
+    the same displacement; bad seconds and a target without a final box are refused."""
+    from gran_ddp.own_motion import rest_creep
+
+    cloud = episode.positions[-1]
+    t = Target(name="rest", positions=cloud, initial_positions=episode.positions[:6],
+               initial_box=episode.box_pos[:6], box_width=0.2)
+    t.meta["final_box"] = [0.5, 0.0]
+    C1, steps = model.history + 1, 30
+    z = model.pca.project(cloud)
+    Z = model.rollout_reduced(np.repeat(z[None], C1, axis=0),
+                              np.tile([0.5, 0.0], (C1 + steps, 1)), np.zeros(C1 + steps - 1))
+    Z = np.asarray(Z, dtype=np.float64)
+    first, last = model.pca.reconstruct(Z[C1 - 1]), model.pca.reconstruct(Z[-1])
+    want = float(np.sqrt(np.mean(np.sum((last - first) ** 2, axis=-1))))
+    got = rest_creep(model, t, steps * float(model.dt))
+    assert want > 1e-5  # the untrained tiny model does creep: the comparison is not 0 == 0
+    assert got == pytest.approx(want, rel=1e-4, abs=1e-7)
+    with pytest.raises(TargetError, match="seconds must be > 0, got 0"):
+        rest_creep(model, t, 0.0)
+    t.meta.pop("final_box")
+    with pytest.raises(TargetError, match="records no final_box"):
+        rest_creep(model, t)
