@@ -17,8 +17,10 @@ difference includes the host's rounding. Exit status 0 done, 2 bad input.
       results/tuning/exact_control --baseline control=0.03
 
 compares two sweeps instead (nothing written): per mode, over the runs both hold (of the
-``--baseline`` setting only, if given), the median and largest |A-D difference|, e.g. the
-same closed loops on two host kinds (gran_ddp.tuning_stats.run_differences).
+``--baseline`` setting only, if given), the median and largest |A-D difference| and B
+against A target by target (better / worse, median difference with its interval, sign test,
+clear gain; gran_ddp.tuning_stats.run_differences): the same closed loops on two host kinds,
+or with two models (A and B may each be several sweeps joined by commas, merged as above).
 """
 from __future__ import annotations
 
@@ -126,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     what.add_argument("--sweeps", nargs="+",
                       help="tuning.json files or directories holding one")
     what.add_argument("--between", nargs=2, metavar=("A", "B"),
-                      help="two sweeps: print how far the runs they share differ, per mode")
+                      help="two sweeps (each SWEEP[,SWEEP...]): print how far the runs they "
+                           "share differ, per mode, and B against A")
     p.add_argument("--baseline", nargs="*",
                    help="NAME=VALUE of the setting the others are compared with (default: "
                         "the first run's setting)")
@@ -174,19 +177,31 @@ def _between(pair: list[str], baseline: list[str] | None) -> int:
     from gran_ddp.tuning_stats import run_differences
 
     try:
-        a, b = (load_sweep(s) for s in pair)
-        rows = run_differences(a["runs"], b["runs"], parse_setting(baseline))
+        sides = []
+        for side in pair:
+            names = [n for n in side.split(",") if n]
+            sweeps = [load_sweep(n) for n in names]
+            runs, identity = merge(sweeps, names)
+            sides.append((runs, identity))
+        (ra, ia), (rb, ib) = sides
+        rows = run_differences(ra, rb, parse_setting(baseline))
         if not rows:
             raise ValueError(f"{pair[0]} and {pair[1]} share no run"
                              + (f" of setting {' '.join(baseline)}" if baseline else ""))
     except ValueError as err:
         print(f"tuning_report: {err}", file=sys.stderr)
         return 2
-    print(f"hosts: A {a.get('hosts') or 'not recorded'}, B {b.get('hosts') or 'not recorded'}")
+    for tag, ident in (("A", ia), ("B", ib)):
+        print(f"{tag}: model {ident['model']} ({(ident['model_sha256'] or 'no sha256')[:12]}),"
+              f" hosts {ident['hosts'] or 'not recorded'}")
     for r in rows:
         print(f"{r['mode']:9s} {r['runs']} runs in both, {r['identical']} identical: |A-D(A) - "
               f"A-D(B)| median {r['median_abs_diff_mm']:.2f} mm, largest "
-              f"{r['max_abs_diff_mm']:.2f} mm ({r['max_target']})")
+              f"{r['max_abs_diff_mm']:.2f} mm ({r['max_target']}); median A {r['median_a_mm']:.2f}"
+              f" / B {r['median_b_mm']:.2f} mm; B better / worse / tied {r['better']}/"
+              f"{r['worse']}/{r['ties']}, median B - A {r['median_diff_mm']:+.2f} mm "
+              f"[{r['ci_mm'][0]:+.2f}, {r['ci_mm'][1]:+.2f}], p = {r['sign_test_p']:.3f}"
+              f"{', clear gain' if r['clear_gain'] else ''}")
     return 0
 
 

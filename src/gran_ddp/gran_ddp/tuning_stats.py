@@ -225,10 +225,13 @@ def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "ope
 
 
 def run_differences(runs_a: list[dict[str, Any]], runs_b: list[dict[str, Any]],
-                    setting: dict | None = None) -> list[dict[str, Any]]:
+                    setting: dict | None = None, alpha: float = 0.05) -> list[dict[str, Any]]:
     """Per mode, the runs that sweeps A and B share (same setting, target and mode; only
-    ``setting`` if given), and how far their A-D lie apart: median and largest |A - B| [mm],
-    the target of the largest, and how many are bit-identical. Failed runs are skipped."""
+    ``setting`` if given), e.g. the same loops on two host kinds or with two models: how far
+    their A-D lie apart (median and largest |B - A| [mm], the target of the largest, how many
+    are bit-identical) and B against A as :func:`paired_comparison` reports it (better /
+    worse / tied, median of B - A [mm], its 95 % interval, sign-test p, ``clear_gain``).
+    Failed runs are skipped."""
     def index(runs):
         return {(setting_key(r["setting"]), r["target"], r["mode"]): r["A_D_mm"] for r in runs
                 if "error" not in r and (setting is None or r["setting"] == setting)}
@@ -236,9 +239,18 @@ def run_differences(runs_a: list[dict[str, Any]], runs_b: list[dict[str, Any]],
     out = []
     for mode in sorted({k[2] for k in a.keys() & b.keys()}):
         keys = sorted(k for k in a.keys() & b.keys() if k[2] == mode)
-        d = np.abs(np.array([a[k] - b[k] for k in keys]))
+        diff = np.array([b[k] - a[k] for k in keys])
+        d = np.abs(diff)
         i = int(np.argmax(d))
+        better, worse = int(np.sum(diff < -TIE_MM)), int(np.sum(diff > TIE_MM))
+        p = sign_test_p(better, worse)
+        lo, hi = bootstrap_median_ci(diff)
         out.append({"mode": mode, "runs": len(keys), "identical": int(np.sum(d == 0.0)),
                     "median_abs_diff_mm": float(np.median(d)),
-                    "max_abs_diff_mm": float(d[i]), "max_target": keys[i][1]})
+                    "max_abs_diff_mm": float(d[i]), "max_target": keys[i][1],
+                    "median_a_mm": float(np.median([a[k] for k in keys])),
+                    "median_b_mm": float(np.median([b[k] for k in keys])),
+                    "better": better, "worse": worse, "ties": len(keys) - better - worse,
+                    "median_diff_mm": float(np.median(diff)), "ci_mm": [lo, hi],
+                    "sign_test_p": p, "clear_gain": bool(p < alpha and hi < 0.0)})
     return out

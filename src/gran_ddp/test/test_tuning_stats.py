@@ -258,13 +258,25 @@ def test_between_reports_how_far_two_sweeps_runs_differ(tmp_path, capsys):
     assert (row["runs"], row["identical"]) == (6, 2)
     assert row["median_abs_diff_mm"] == pytest.approx(0.375)
     assert (row["max_abs_diff_mm"], row["max_target"]) == (pytest.approx(2.0), "t3")
+    assert (row["better"], row["worse"], row["ties"]) == (2, 2, 2)  # B - A signed
+    assert row["median_diff_mm"] == pytest.approx(0.0) and not row["clear_gain"]
+    assert row["sign_test_p"] == pytest.approx(1.0)
+    (gain,) = run_differences(runs, [{**r, "A_D_mm": r["A_D_mm"] - 1.0} for r in runs],
+                              {"control": 0.03})  # B 1 mm better on all 6: p = 1/32
+    assert (gain["better"], gain["sign_test_p"]) == (6, pytest.approx(2 / 64))
+    assert gain["clear_gain"] and gain["ci_mm"] == [pytest.approx(-1.0)] * 2
     (whole,) = run_differences(runs, moved)  # both settings: the 0.1 runs are identical
     assert (whole["runs"], whole["identical"]) == (12, 8)
     a = _write_sweep(tmp_path / "a", runs, model="models/m")
     b = _write_sweep(tmp_path / "b", moved, model="models/m", hosts=["x86_64/A/avx512f"])
     assert main(["--between", str(a), str(b), "--baseline", "control=0.03"]) == 0
     out = capsys.readouterr().out
-    assert "median 0.38 mm, largest 2.00 mm (t3)" in out and "B ['x86_64/A/avx512f']" in out
+    assert "median 0.38 mm, largest 2.00 mm (t3)" in out and "['x86_64/A/avx512f']" in out
+    assert "B better / worse / tied 2/2/2" in out
+    c = _write_sweep(tmp_path / "c", moved[:6], model="models/m")  # B as two sweeps
+    d = _write_sweep(tmp_path / "d", moved[6:], model="models/m")
+    assert main(["--between", str(a), f"{c},{d}"]) == 0
+    assert "12 runs in both, 8 identical" in capsys.readouterr().out
     assert main(["--between", str(a), str(b), "--baseline", "control=9"]) == 2
     assert "share no run of setting control=9" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # --sweeps without --out
