@@ -54,7 +54,11 @@ def _model_rollout(model: Any, target: Target, system: GranularSystem) -> np.nda
     if U.shape[0] < 1 or not np.all(np.isfinite(U)):
         raise TargetError(f"target {target.name!r}: reference_accels must be finite and "
                           f"non-empty, got shape {U.shape}")
-    x0 = initial_state(model, target)
+    return _rollout(system, initial_state(model, target), U)
+
+
+def _rollout(system: GranularSystem, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Stacked states [N + 1, n] (float64) of the fast rollout from x0 [n] under U [N, 1]."""
     X = system.fast.rollout(x0[None], U[None])
     return np.asarray(X.detach().cpu().numpy() if hasattr(X, "detach") else X,
                       dtype=np.float64)[0]
@@ -126,10 +130,7 @@ def rest_creep(model: Any, target: Target, seconds: float = 1.0,
                   initial_positions=np.repeat(target.positions[None], C1, axis=0),
                   initial_box=np.tile(box, (C1, 1)), box_width=target.box_width)
     steps = max(1, int(round(seconds / float(model.dt))))
-    x0 = initial_state(model, rest)
-    X = system.fast.rollout(x0[None], np.zeros((1, steps, 1)))
-    X = np.asarray(X.detach().cpu().numpy() if hasattr(X, "detach") else X,
-                   dtype=np.float64)[0]
+    X = _rollout(system, initial_state(model, rest), np.zeros((steps, 1)))
     first = model.pca.reconstruct(system.layout.unstack(X[0])[0][-1])
     last = model.pca.reconstruct(system.layout.unstack(X[-1])[0][-1])
     return float(_rmse(last, first))

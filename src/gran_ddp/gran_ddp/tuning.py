@@ -185,6 +185,7 @@ def summarise(runs: list[dict[str, Any]],
     from gran_ddp.tuning_stats import no_worse, setting_key
 
     key = lambda r: setting_key(r["setting"])  # noqa: E731
+    ol_ref = None if open_loop_setting is None else setting_key(open_loop_setting)
     ol = {(key(r), r["target"]): r["A_D_mm"] for r in runs
           if r["mode"] == "open_loop" and "error" not in r}
     out = []
@@ -193,7 +194,7 @@ def summarise(runs: list[dict[str, Any]],
         group = list(group)
         ok = [r for r in group if "error" not in r]
         ad = np.array([r["A_D_mm"] for r in ok])
-        ref = k if open_loop_setting is None else setting_key(open_loop_setting)
+        ref = k if ol_ref is None else ol_ref
         vs = [no_worse(r["A_D_mm"], ol[(ref, r["target"])]) for r in ok
               if (ref, r["target"]) in ol]
         out.append({"setting": json.loads(k), "mode": mode, "runs_ok": len(ok),

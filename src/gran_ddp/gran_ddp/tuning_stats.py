@@ -20,7 +20,8 @@ same targets, so settings are compared *paired*, target by target:
   independent draw with the overall rate q, and :func:`share_chance`, the chance of
   "no worse on >= 90 % of n targets" for such draws;
 - :func:`run_differences`: the same (setting, target, mode) in two sweeps, e.g. the same loops
-  on two host kinds: per mode the median and largest |A-D difference|.
+  on two host kinds or with two models: per mode the median and largest |A-D difference|,
+  and B against A with the statistics of :func:`paired_comparison`.
 
 A run is a dict with at least ``setting`` (dict), ``target`` (name), ``mode`` and ``A_D_mm``
 (runs with ``error`` are skipped), as in tuning.json.
@@ -47,8 +48,6 @@ def setting_key(setting: dict) -> str:
     """The identity of a sweep setting: its JSON with sorted keys."""
     return json.dumps(setting, sort_keys=True)
 
-
-_key = setting_key
 
 
 def no_worse(ad_mm: float, open_loop_mm: float) -> bool:
@@ -87,9 +86,21 @@ def bootstrap_median_ci(diffs: Sequence[float], level: float = 0.95, resamples: 
     return float(lo), float(hi)
 
 
+def _paired_stats(diffs: np.ndarray, alpha: float = 0.05, level: float = 0.95,
+                  resamples: int = 4000) -> dict[str, Any]:
+    """Paired differences [mm] (negative: better) -> better / worse / ties (|d| <= TIE_MM),
+    median, its bootstrap interval, sign-test p and ``clear_gain`` (p < alpha, hi < 0)."""
+    better, worse = int(np.sum(diffs < -TIE_MM)), int(np.sum(diffs > TIE_MM))
+    p = sign_test_p(better, worse)
+    lo, hi = bootstrap_median_ci(diffs, level, resamples)
+    return {"better": better, "worse": worse, "ties": int(diffs.size) - better - worse,
+            "median_diff_mm": float(np.median(diffs)), "ci_mm": [lo, hi], "ci_level": level,
+            "sign_test_p": p, "clear_gain": bool(p < alpha and hi < 0.0)}
+
+
 def _by_target(runs: list[dict[str, Any]], setting: str, mode: str) -> dict[str, float]:
     return {r["target"]: float(r["A_D_mm"]) for r in runs
-            if "error" not in r and r["mode"] == mode and _key(r["setting"]) == setting}
+            if "error" not in r and r["mode"] == mode and setting_key(r["setting"]) == setting}
 
 
 def paired_comparison(runs: list[dict[str, Any]], baseline: dict | None = None,
@@ -102,8 +113,8 @@ def paired_comparison(runs: list[dict[str, Any]], baseline: dict | None = None,
     ``sign_test_p`` and ``clear_gain`` (p < alpha and hi < 0)."""
     if not runs:
         return []
-    base = _key(runs[0]["setting"] if baseline is None else baseline)
-    settings = list(dict.fromkeys(_key(r["setting"]) for r in runs))
+    base = setting_key(runs[0]["setting"] if baseline is None else baseline)
+    settings = list(dict.fromkeys(setting_key(r["setting"]) for r in runs))
     if base not in settings:
         raise ValueError(f"baseline setting {base} is not among the runs' settings "
                          f"{settings}")
@@ -119,16 +130,8 @@ def paired_comparison(runs: list[dict[str, Any]], baseline: dict | None = None,
             if not common:
                 continue
             d = np.array([other[t] - ref[t] for t in common])
-            better = int(np.sum(d < -TIE_MM))
-            worse = int(np.sum(d > TIE_MM))
-            p = sign_test_p(better, worse)
-            lo, hi = bootstrap_median_ci(d, level, resamples)
             out.append({"setting": json.loads(s), "baseline": json.loads(base), "mode": mode,
-                        "targets": len(common), "better": better, "worse": worse,
-                        "ties": len(common) - better - worse,
-                        "median_diff_mm": float(np.median(d)), "ci_mm": [lo, hi],
-                        "ci_level": level, "sign_test_p": p,
-                        "clear_gain": bool(p < alpha and hi < 0.0)})
+                        "targets": len(common), **_paired_stats(d, alpha, level, resamples)})
     return out
 
 
@@ -148,7 +151,7 @@ def replicate_spread(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in runs:
         if "error" in r:
             continue
-        g = groups.setdefault((_key(r["setting"]), r["mode"]), {})
+        g = groups.setdefault((setting_key(r["setting"]), r["mode"]), {})
         g.setdefault(motion_of(r["target"]), []).append(float(r["A_D_mm"]))
     out = []
     for (s, mode), motions in groups.items():
@@ -192,13 +195,13 @@ def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "ope
     if against_setting is not None:
         ref = {r["target"]: float(r["A_D_mm"]) for r in runs
                if "error" not in r and r["mode"] == against
-               and _key(r["setting"]) == _key(against_setting)}
+               and setting_key(r["setting"]) == setting_key(against_setting)}
     for r in runs:
         if "error" in r or r["mode"] not in (mode, against):
             continue
         if against_setting is not None and r["mode"] == against:
             continue  # taken from ref, once per setting below
-        g = groups.setdefault(_key(r["setting"]), {})
+        g = groups.setdefault(setting_key(r["setting"]), {})
         scene = g.setdefault(motion_of(r["target"]), {}).setdefault(r["target"], {})
         scene[r["mode"]] = float(r["A_D_mm"])
         if r["target"] in ref:
@@ -242,15 +245,10 @@ def run_differences(runs_a: list[dict[str, Any]], runs_b: list[dict[str, Any]],
         diff = np.array([b[k] - a[k] for k in keys])
         d = np.abs(diff)
         i = int(np.argmax(d))
-        better, worse = int(np.sum(diff < -TIE_MM)), int(np.sum(diff > TIE_MM))
-        p = sign_test_p(better, worse)
-        lo, hi = bootstrap_median_ci(diff)
         out.append({"mode": mode, "runs": len(keys), "identical": int(np.sum(d == 0.0)),
                     "median_abs_diff_mm": float(np.median(d)),
                     "max_abs_diff_mm": float(d[i]), "max_target": keys[i][1],
                     "median_a_mm": float(np.median([a[k] for k in keys])),
                     "median_b_mm": float(np.median([b[k] for k in keys])),
-                    "better": better, "worse": worse, "ties": len(keys) - better - worse,
-                    "median_diff_mm": float(np.median(diff)), "ci_mm": [lo, hi],
-                    "sign_test_p": p, "clear_gain": bool(p < alpha and hi < 0.0)})
+                    **_paired_stats(diff, alpha)})
     return out
