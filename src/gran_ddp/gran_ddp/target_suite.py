@@ -4,8 +4,9 @@ Every target is the final frame of a simulator episode driven by a held-out box 
 ends at rest (so it is exactly reachable), from the design's box widths. Motions are written
 as box velocity profiles ``v_0 = 0, v_1, ..., v_N = 0`` at the frame boundaries; the command
 of step k is ``a_k = (v_{k+1} - v_k) / T``, held over the frame as the simulator does, so the
-box ends exactly at rest (``T sum_k a_k = v_N = 0``). Families (parameters in
-:class:`MotionSpec`, frames of T = 1/60 s):
+box ends exactly at rest (``T sum_k a_k = v_N = 0``). The profiles are
+gran_sim.box_motions' (shared with the dataset design ``target_motions``, random draws of
+the same families). Families (parameters in :class:`MotionSpec`, frames of T = 1/60 s):
 
 - ``push``: ramp to ``V = a1 n1 T`` toward ``direction`` over n1 frames, stop over n2
   frames; a hard stop (few frames, |a| near u_max) throws the sand against the wall and
@@ -99,31 +100,16 @@ class MotionSpec:
                               f"{SPLITS}")
 
     def velocity_profile(self, dt: float) -> np.ndarray:
-        """Box x velocity [m/s] at the frame boundaries of the motion, v[0] = v[-1] = 0."""
-        p, s = self.params, float(self.direction)
+        """Box x velocity [m/s] at the frame boundaries of the motion, v[0] = v[-1] = 0
+        (gran_sim.box_motions.velocity_profile, the one owner of the families' profiles)."""
+        from gran_sim.box_motions import velocity_profile
 
-        def ramp(v_from: float, v_to: float, frames: int) -> list[float]:
-            return list(v_from + (v_to - v_from) * np.arange(1, frames + 1) / frames)
-
-        if self.family == "push":
-            V = s * p["a1"] * p["n1"] * dt
-            return np.array([0.0, *ramp(0, V, p["n1"]), *ramp(V, 0, p["n2"])])
-        if self.family == "stop_and_go":
-            V = s * p["a1"] * p["n1"] * dt
-            leg = [*ramp(0, V, p["n1"]), *ramp(V, 0, p["n2"])]
-            return np.array([0.0, *leg, *([0.0] * p["pause"]), *leg])
-        if self.family == "reversal":
-            V = s * p["a1"] * p["n1"] * dt
-            return np.array([0.0, *ramp(0, V, p["n1"]), *ramp(V, -V, p["n2"]),
-                             *ramp(-V, 0, p["n3"])])
-        if self.family == "oscillation":
-            f, d, periods = p["f"], p["d"], p["periods"]
-            frames = int(round(periods / (f * dt)))
-            t = np.arange(frames + 1) * dt
-            v = s * math.pi * f * d * np.sin(2 * math.pi * f * t)
-            v[-1] = 0.0
-            return v
-        raise TargetError(f"motion {self.name!r}: family {self.family!r} has no profile")
+        if self.family == "preset":
+            raise TargetError(f"motion {self.name!r}: family 'preset' has no profile")
+        try:
+            return velocity_profile(self.family, self.direction, self.params, dt)
+        except ValueError as exc:
+            raise TargetError(f"motion {self.name!r}: {exc}") from exc
 
     def accels(self, steps: int, dt: float) -> np.ndarray:
         """Commands [steps] [m/s^2] of the controlled steps (the motion, then rest)."""
@@ -139,13 +125,10 @@ class MotionSpec:
 
 def _box(accels: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact box x position and velocity [steps+1] (the simulator's kinematics)."""
-    b = np.empty(accels.size + 1)
-    v = np.empty(accels.size + 1)
-    b[0], v[0] = BOX_START, 0.0
-    for k, a in enumerate(accels):
-        b[k + 1] = b[k] + v[k] * dt + 0.5 * a * dt * dt
-        v[k + 1] = v[k] + a * dt
-    return b, v
+    from gran_sim.motions import box_trajectory
+
+    pos, vel = box_trajectory(accels, dt, start=(BOX_START, 0.0))
+    return pos[:, 0], vel[:, 0]
 
 
 def check_motion(spec: MotionSpec, accels: np.ndarray, dt: float, min_rest: int = 20,

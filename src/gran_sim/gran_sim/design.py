@@ -14,6 +14,9 @@ Seeds are the episode index, so a design is reproducible.
 Beyond the paper, the "planner" design holds the planner-like command families of
 `command_families` (piecewise constant, bang-bang, stops, dither) over the same widths, and
 "augmented" is default + planner: data where the iLQR planner drives the model.
+"target_motions" draws random motions of the shaping targets' own families
+(`box_motions`: pushes and jabs with their stops, stop-and-go, reversals, single
+oscillations, each ending at rest), and "augmented_targets" is augmented + target_motions.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .box_motions import MOTION_FAMILIES, random_motion
 from .command_families import FAMILIES, family_accels
 from .motions import MAX_FREQUENCY, peak_acceleration, sinusoid_accels
 
@@ -31,8 +35,9 @@ from .motions import MAX_FREQUENCY, peak_acceleration, sinusoid_accels
 class EpisodeSpec:
     """One scripted episode: box width [m], frequency [Hz], amplitude [m], seed.
 
-    family: "sinusoid" (the paper's; frequency and amplitude define it) or one of
-    command_families.FAMILIES (then the seed draws the motion; frequency = amplitude = 0).
+    family: "sinusoid" (the paper's; frequency and amplitude define it), one of
+    command_families.FAMILIES or one of box_motions.MOTION_FAMILIES (then the seed draws the
+    motion; frequency = amplitude = 0).
     """
 
     episode_id: str
@@ -43,13 +48,18 @@ class EpisodeSpec:
     family: str = "sinusoid"
 
     def __post_init__(self) -> None:
-        if self.family != "sinusoid" and self.family not in FAMILIES:
+        if (self.family != "sinusoid" and self.family not in FAMILIES
+                and self.family not in MOTION_FAMILIES):
             raise ValueError(f"EpisodeSpec.family = {self.family!r} is not allowed: choose "
-                             f"'sinusoid' or one of {FAMILIES}")
+                             f"'sinusoid' or one of {FAMILIES + MOTION_FAMILIES}")
 
     def accels(self, num_steps: int = 95, settle_frames: int = 6,
                frame_dt: float = 1.0 / 60.0) -> np.ndarray:
         """Per-frame box accelerations [num_steps] [m/s^2]."""
+        if self.family in MOTION_FAMILIES:
+            start = settle_frames - 1
+            _, _, a = random_motion(self.family, self.seed, num_steps - start, frame_dt)
+            return np.concatenate([np.zeros(start), a])
         if self.family != "sinusoid":
             return family_accels(self.family, self.seed, num_steps, settle_frames, frame_dt,
                                  end_at_rest=self.seed % 2 == 0)
@@ -147,14 +157,38 @@ def augmented_plus_design() -> list[EpisodeSpec]:
     return augmented_design() + planner_more_design()
 
 
+def target_motions_design(per_family: int = 9, seed_offset: int = 30_000,
+                          prefix: str = "tm") -> list[EpisodeSpec]:
+    """Random motions of the shaping targets' families (box_motions.MOTION_FAMILIES):
+    widths x families x per_family seeds (144 by default), seeds from seed_offset (apart
+    from every other design's and from the target suite's 101-413), ids "tm..."."""
+    specs = []
+    idx = 0
+    for w in DEFAULT_WIDTHS:
+        for fam in MOTION_FAMILIES:
+            for j in range(per_family):
+                eid = f"{prefix}{idx:04d}_w{round(w * 1000):03d}_{fam}{j:d}"
+                specs.append(EpisodeSpec(eid, float(w), 0.0, 0.0, seed_offset + idx, fam))
+                idx += 1
+    return specs
+
+
+def augmented_targets_design() -> list[EpisodeSpec]:
+    """augmented (420) plus target_motions (144): 564 episodes."""
+    return augmented_design() + target_motions_design()
+
+
 DESIGNS = {"default": default_design, "medium": medium_design, "small": small_design,
            "planner": planner_design, "augmented": augmented_design,
-           "planner_more": planner_more_design, "augmented_plus": augmented_plus_design}
+           "planner_more": planner_more_design, "augmented_plus": augmented_plus_design,
+           "target_motions": target_motions_design,
+           "augmented_targets": augmented_targets_design}
 
 
 def get_design(name: str) -> list[EpisodeSpec]:
     """Design by name: "default" (324), "medium" (48), "small" (8), "planner" (96),
-    "augmented" (420), "planner_more" (192) or "augmented_plus" (612)."""
+    "augmented" (420), "planner_more" (192), "augmented_plus" (612), "target_motions"
+    (144) or "augmented_targets" (564)."""
     if name not in DESIGNS:
         raise ValueError(f"design {name!r} is unknown: choose one of {sorted(DESIGNS)}")
     return DESIGNS[name]()

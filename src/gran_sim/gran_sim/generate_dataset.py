@@ -61,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="episode design: default (324, the paper's), medium (48), small "
                              "(8), planner (96 planner-like), augmented (default + planner), "
                              "planner_more (192 further planner-like), augmented_plus "
-                             "(augmented + planner_more)")
+                             "(augmented + planner_more), target_motions (144 random "
+                             "motions of the target families), augmented_targets (augmented "
+                             "+ target_motions)")
     parser.add_argument("--material", default="ngf", choices=["ngf", "dp"])
     add_engine_arguments(parser, workers_help="local worker processes, or the CPUs of the "
                          "private Ray instance (--engine ray without --address)")
