@@ -51,6 +51,8 @@ from gran_ddp.targets import PRESETS, Target, TargetError, episode_accels, prese
 __all__ = [
     "EVAL_SUITE",
     "FAMILIES",
+    "TUNING_REPLICATES",
+    "TUNING_REPLICATES_MORE",
     "TUNING_SET",
     "MotionSpec",
     "check_motion",
@@ -252,6 +254,11 @@ def replicate(spec: MotionSpec, r: int) -> MotionSpec:
 # replicates, written to <out>/tuning_replicates/; not part of "all")
 TUNING_REPLICATES: tuple[MotionSpec, ...] = tuple(
     replicate(s, r) for r in range(1, REPLICATES + 1) for s in TUNING_SET)
+# replicates 3 and 4 (make_targets --suite --split replicates_more, 26 more scenes: r = 3 is
+# the motion's own width with seed + 300, r = 4 the fourth width with seed + 400), added 25
+# Dec 2026 when a model candidate's tuning comparison needed more scenes than 39
+TUNING_REPLICATES_MORE: tuple[MotionSpec, ...] = tuple(
+    replicate(s, r) for r in range(REPLICATES + 1, 2 * REPLICATES + 1) for s in TUNING_SET)
 
 PRESET_SPECS: tuple[MotionSpec, ...] = (
     MotionSpec("example1", "preset", 1, {}, 0.40, 0, "eval",
@@ -264,10 +271,11 @@ assert tuple(s.name for s in PRESET_SPECS) == PRESETS
 
 def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[MotionSpec]:
     """Specs of ``split`` ("eval": the suite and the presets, "tuning", "all" = both,
-    "replicates": TUNING_REPLICATES), optionally only those named in ``only``."""
-    if split not in ("eval", "tuning", "all", "replicates"):
-        raise TargetError(f"split must be 'eval', 'tuning', 'all' or 'replicates', got "
-                          f"{split!r}")
+    "replicates": TUNING_REPLICATES, "replicates_more": TUNING_REPLICATES_MORE), optionally
+    only those named in ``only``."""
+    if split not in ("eval", "tuning", "all", "replicates", "replicates_more"):
+        raise TargetError(f"split must be 'eval', 'tuning', 'all', 'replicates' or "
+                          f"'replicates_more', got {split!r}")
     specs = []
     if split in ("eval", "all"):
         specs += [*EVAL_SUITE, *PRESET_SPECS]
@@ -275,6 +283,8 @@ def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[M
         specs += list(TUNING_SET)
     if split == "replicates":
         specs += list(TUNING_REPLICATES)
+    if split == "replicates_more":
+        specs += list(TUNING_REPLICATES_MORE)
     if only:
         known = {s.name for s in specs}
         missing = sorted(set(only) - known)

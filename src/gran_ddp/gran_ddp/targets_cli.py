@@ -41,10 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--suite", action="store_true",
                         help="make the evaluation suite and tuning set instead of the presets")
     parser.add_argument("--split", default="all",
-                        choices=["all", "eval", "tuning", "replicates"],
+                        choices=["all", "eval", "tuning", "replicates", "replicates_more"],
                         help="with --suite: which targets (replicates: the tuning motions "
                              "in two other widths and seeds each, to <out>/tuning_replicates; "
-                             "not part of all)")
+                             "replicates_more: replicates 3 and 4, the same folder; neither "
+                             "is part of all)")
     parser.add_argument("--batch-size", type=int, default=8,
                         help="with --suite: episodes simulated together")
     args = parser.parse_args(argv)

@@ -19,6 +19,8 @@ same targets, so settings are compared *paired*, target by target:
   all of its scenes or flips between them, against the count expected if every scene were an
   independent draw with the overall rate q, and :func:`share_chance`, the chance of
   "no worse on >= 90 % of n targets" for such draws;
+- :func:`sign_test_power`: the chance that the sign test finds a gain on n scenes when a
+  setting is better on each with probability q (how many tuning scenes a comparison needs);
 - :func:`run_differences`: the same (setting, target, mode) in two sweeps, e.g. the same loops
   on two host kinds or with two models: per mode the median and largest |A-D difference|,
   and B against A with the statistics of :func:`paired_comparison`.
@@ -38,7 +40,7 @@ import numpy as np
 
 __all__ = ["bootstrap_median_ci", "motion_of", "no_worse", "paired_comparison",
            "replicate_spread", "run_differences", "scene_consistency", "setting_key",
-           "share_chance", "sign_test_p"]
+           "share_chance", "sign_test_p", "sign_test_power"]
 
 TIE_MM = 1e-6  # |difference| at or below this [mm] is a tie (identical runs differ by 0)
 _REPLICATE = re.compile(r"^(?P<motion>.+)_r(?P<k>\d+)$")
@@ -176,6 +178,16 @@ def share_chance(q: float, n: int, share: float = 0.9) -> float:
                          "(0, 1]")
     k0 = math.ceil(share * n - 1e-12)
     return float(sum(math.comb(n, k) * q ** k * (1.0 - q) ** (n - k) for k in range(k0, n + 1)))
+
+
+def sign_test_power(q: float, n: int, alpha: float = 0.05) -> float:
+    """P(the exact two-sided sign test of n paired scenes gives p < alpha with more better
+    than worse) when each scene is better independently with probability q (no ties)."""
+    if not (0.0 <= q <= 1.0) or n < 1 or not (0.0 < alpha < 1.0):
+        raise ValueError(f"q = {q} must lie in [0, 1], n = {n} >= 1, alpha = {alpha} in "
+                         "(0, 1)")
+    return float(sum(math.comb(n, k) * q ** k * (1.0 - q) ** (n - k)
+                     for k in range(n + 1) if 2 * k > n and sign_test_p(k, n - k) < alpha))
 
 
 def scene_consistency(runs: list[dict[str, Any]], mode: str, against: str = "open_loop",

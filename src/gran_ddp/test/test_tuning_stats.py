@@ -18,6 +18,7 @@ from gran_ddp.target_suite import (
     DESIGN_WIDTHS,
     EVAL_SUITE,
     TUNING_REPLICATES,
+    TUNING_REPLICATES_MORE,
     TUNING_SET,
     replicate,
     spec_folder,
@@ -32,6 +33,7 @@ from gran_ddp.tuning_stats import (
     scene_consistency,
     share_chance,
     sign_test_p,
+    sign_test_power,
 )
 
 
@@ -118,6 +120,22 @@ def test_replicate_spread_groups_a_motions_scenes():
     assert replicate_spread(_runs({0.03: [1.0, 2.0]})) == []
 
 
+def test_sign_test_power_known_values():
+    """n = 6: only 6 of 6 reaches p < 0.05 (p = 0.031; 5 of 6 gives 0.22), so the power is
+    q^6; n = 10: 9 or 10 of 10 (p = 0.021, 0.002; 8 of 10 gives 0.11); a fair coin finds a
+    gain at most alpha / 2 of the time; power grows with n."""
+    for q in (0.5, 0.7, 0.9):
+        assert sign_test_power(q, 6) == pytest.approx(q ** 6)
+        assert sign_test_power(q, 10) == pytest.approx(10 * q ** 9 * (1 - q) + q ** 10)
+    assert sign_test_power(0.5, 40) <= 0.025
+    assert sign_test_power(0.65, 39) < sign_test_power(0.65, 90) < sign_test_power(0.65, 200)
+    # 5 scenes can never show a gain: 5 of 5 gives p = 2 / 32 = 0.0625
+    assert sign_test_power(1.0, 5) == 0.0 and sign_test_power(1.0, 6) == 1.0
+    assert sign_test_power(0.0, 30) == 0.0
+    with pytest.raises(ValueError, match="q = 1.2"):
+        sign_test_power(1.2, 10)
+
+
 def test_share_chance_is_the_binomial_tail():
     assert share_chance(1.0, 16) == 1.0 and share_chance(0.0, 16) == 0.0
     # >= 90 % of 16 is >= 15 of 16: 16 q^15 (1 - q) + q^16
@@ -177,9 +195,27 @@ def test_tuning_replicates_are_the_tuning_motions_in_other_scenes():
         assert r1.width != r2.width and r1.seed != r2.seed
     with pytest.raises(TargetError, match="only tuning motions are replicated"):
         replicate(EVAL_SUITE[0], 1)
-    with pytest.raises(TargetError, match="split must be 'eval', 'tuning', 'all' or "
-                       "'replicates', got 'x'"):
+    with pytest.raises(TargetError, match="split must be 'eval', 'tuning', 'all', "
+                       "'replicates' or 'replicates_more', got 'x'"):
         suite_specs("x")
+
+
+def test_more_replicates_cover_every_width_with_new_seeds():
+    """Replicates 3 and 4: with replicates 1 and 2 and the motion itself, every motion is in
+    all four design widths (r = 3 in its own width with another seed), no seed repeats."""
+    assert suite_specs("replicates_more") == list(TUNING_REPLICATES_MORE)
+    assert len(TUNING_REPLICATES_MORE) == 2 * len(TUNING_SET)
+    everything = [*suite_specs("all"), *TUNING_REPLICATES, *TUNING_REPLICATES_MORE]
+    seeded = [s for s in everything if s.family != "preset"]  # the presets share seed 0
+    assert len({s.seed for s in seeded}) == len(seeded)
+    assert len({s.name for s in everything}) == len(everything)
+    for b in TUNING_SET:
+        scenes = [b] + [s for s in (*TUNING_REPLICATES, *TUNING_REPLICATES_MORE)
+                        if s.replicate_of == b.name]
+        assert [s.name for s in scenes[3:]] == [f"{b.name}_r3", f"{b.name}_r4"]
+        assert len(scenes) == 5 and set(s.width for s in scenes) == set(DESIGN_WIDTHS)
+        assert scenes[3].width == b.width and scenes[3].seed == b.seed + 300
+        assert all(spec_folder(s) == "tuning_replicates" for s in scenes[1:])
 
 
 def _write_sweep(path, runs, **fields):
