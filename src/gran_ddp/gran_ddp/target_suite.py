@@ -115,14 +115,14 @@ class MotionSpec:
 
     def accels(self, steps: int, dt: float) -> np.ndarray:
         """Commands [steps] [m/s^2] of the controlled steps (the motion, then rest)."""
+        from gran_sim.box_motions import motion_accels
+
         if self.family == "preset":
             return preset_motion(self.name, steps, dt)
-        v = self.velocity_profile(dt)
-        a = np.diff(v) / dt
-        if a.size > steps:
-            raise TargetError(f"motion {self.name!r} needs {a.size} steps, the episode has "
-                              f"{steps}")
-        return np.concatenate([a, np.zeros(steps - a.size)])
+        try:
+            return motion_accels(self.family, self.direction, self.params, steps, dt)
+        except ValueError as exc:
+            raise TargetError(f"motion {self.name!r}: {exc}") from exc
 
 
 def _box(accels: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -76,15 +76,20 @@ def velocity_profile(family: str, direction: int, params: dict, dt: float) -> np
     return v
 
 
+def _commands(v: np.ndarray, steps: int, dt: float, what: str) -> np.ndarray:
+    """Commands [steps] [m/s^2] of the velocity profile ``v`` followed by rest."""
+    a = np.diff(v) / dt
+    if a.size > steps:
+        raise ValueError(f"{what} needs {a.size} steps, the episode has {steps}")
+    return np.concatenate([a, np.zeros(steps - a.size)])
+
+
 def motion_accels(family: str, direction: int, params: dict, steps: int,
                   dt: float) -> np.ndarray:
     """Commands [steps] [m/s^2] of a motion followed by rest; ValueError if it needs more
     than ``steps`` steps."""
-    a = np.diff(velocity_profile(family, direction, params, dt)) / dt
-    if a.size > steps:
-        raise ValueError(f"{family} motion {params} needs {a.size} steps, the episode has "
-                         f"{steps}")
-    return np.concatenate([a, np.zeros(steps - a.size)])
+    return _commands(velocity_profile(family, direction, params, dt), steps, dt,
+                     f"{family} motion {params}")
 
 
 def _draw(family: str, rng: np.random.Generator) -> dict:
@@ -122,7 +127,7 @@ def random_motion(family: str, seed: int, steps: int, dt: float, a_max: float = 
         v = velocity_profile(family, direction, params, dt)
         if v.size - 1 > steps - min_rest:
             continue
-        a = motion_accels(family, direction, params, steps, dt)
+        a = _commands(v, steps, dt, f"{family} motion {params}")
         b, _ = box_trajectory(a, dt, start=(0.0, 0.0))
         if np.max(np.abs(a)) <= a_max and np.max(np.abs(b[:, 0])) <= max_excursion:
             return direction, params, a
