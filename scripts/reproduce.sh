@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # `make reproduce`: the whole pipeline from nothing, results generated, not copied:
-#   dataset -> model (+ its held-out evaluation) -> target suite (make_targets --suite)
+#   dataset -> base model -> target-motion data -> fine-tuned model (+ its held-out
+#   evaluation) -> target suite (make_targets --suite)
 #   -> per-target baselines (target_baselines) -> suite (every evaluation target x MODES,
 #   each run scored settled) -> results/ (results.json, RESULTS.md, figures) -> README block.
 # The wall time of every stage goes to $RESULTS/timings.json (and into results.json).
-# Resumable: the dataset and the suite resume, a trained model / written targets are kept
-# (delete $OUT/model or $OUT/targets to redo them); a kept stage keeps its recorded time.
+# Resumable: the datasets and the suite resume, a trained model / written targets are kept
+# (delete $OUT/model_base, $OUT/model or $OUT/targets to redo them); a kept stage keeps its
+# recorded time.
 #
 # Configuration (environment variables, defaults in brackets):
-#   OUT [runs/reproduce]      work directory (data/, model/, targets/, baselines.json, suite/)
+#   OUT [runs/reproduce]      work directory (data/, model_base/, data_targets/, model/,
+#                             targets/, baselines.json, suite/)
 #   RESULTS [results]         results directory; the README block is spliced only when it is
 #                             the repository's results/ (SPLICE_README=1/0 overrides)
 #   ENGINE [local] WORKERS [2] engine and parallel cases / dataset workers (local or ray)
@@ -16,7 +19,15 @@
 #   DESIGN [augmented]        dataset design (augmented: the paper's 324 sinusoids + 96
 #                             planner-like episodes, the reference model's; default: the 324)
 #   DATASET_ARGS [""]         extra generate_dataset arguments (--limit, --set ...)
-#   TRAIN_ARGS [models/reference.args]  gran_model train arguments
+#   TRAIN_ARGS [models/reference.args]  gran_model train arguments of the base model
+#   FINETUNE [1]              1: fine-tune the base on FINETUNE_DESIGN (the default model's
+#                             recipe, README "The targets' own families as data"); 0: the
+#                             base model is the model
+#   FINETUNE_DESIGN [augmented_targets]  design of the fine-tuning data: DESIGN's episodes
+#                             (linked from data/, not simulated again) plus the new ones
+#   FINETUNE_DATASET_ARGS [$DATASET_ARGS]  generate_dataset arguments of the fine-tuning data
+#   FINETUNE_ARGS [models/finetune.args]  gran_model train arguments of the fine-tuning
+#                             (--init is added)
 #   EVAL_ARGS [""]            extra gran_model evaluate arguments
 #   MODEL [""]                an existing model directory: skips dataset and training
 #   TARGET_ARGS [""]          extra make_targets --suite arguments (--only, --n-particles)
@@ -36,6 +47,10 @@ MODES="${MODES:-open_loop feedback mpc}"
 DESIGN="${DESIGN:-augmented}"
 DATASET_ARGS="${DATASET_ARGS:-}"
 TRAIN_ARGS="${TRAIN_ARGS:-$(cat "$ROOT/models/reference.args" 2>/dev/null || true)}"
+FINETUNE="${FINETUNE:-1}"
+FINETUNE_DESIGN="${FINETUNE_DESIGN:-augmented_targets}"
+FINETUNE_DATASET_ARGS="${FINETUNE_DATASET_ARGS-$DATASET_ARGS}"
+FINETUNE_ARGS="${FINETUNE_ARGS:-$(cat "$ROOT/models/finetune.args" 2>/dev/null || true)}"
 EVAL_ARGS="${EVAL_ARGS:-}"
 MODEL="${MODEL:-}"
 TARGET_ARGS="${TARGET_ARGS:-}"
@@ -68,14 +83,40 @@ PY
 if [[ -z "$MODEL" ]]; then
   stage dataset ros2 run gran_sim generate_dataset --out "$OUT/data" --design "$DESIGN" \
     --workers "$WORKERS" --engine "$ENGINE" $DATASET_ARGS
-  MODEL="$OUT/model"
-  if [[ -f "$MODEL/metadata.json" ]]; then
-    echo "=== reproduce: model: kept $MODEL (delete it to train again)" >&2
+  BASE="$OUT/model_base"
+  if [[ -f "$BASE/metadata.json" ]]; then
+    echo "=== reproduce: base model: kept $BASE (delete it to train again)" >&2
   else
-    stage train ros2 run gran_model train --data "$OUT/data" --out "$MODEL" $TRAIN_ARGS
+    stage train ros2 run gran_model train --data "$OUT/data" --out "$BASE" $TRAIN_ARGS
   fi
-  stage model_evaluation ros2 run gran_model evaluate --model "$MODEL" --data "$OUT/data" \
-    --out "$MODEL/evaluation" $EVAL_ARGS
+  EVAL_DATA="$OUT/data"
+  UNSEEN=()
+  if [[ "$FINETUNE" == 1 ]]; then
+    # the fine-tuning data holds DESIGN's episodes: link them (same simulator, config and
+    # seeds; generate_dataset checks the manifest) and simulate only the new ones
+    mkdir -p "$OUT/data_targets/episodes"
+    for ep in "$OUT/data/episodes"/*/; do
+      [[ -d "$ep" ]] || continue
+      dest="$OUT/data_targets/episodes/$(basename "$ep")"
+      [[ -e "$dest" ]] || cp -al "$ep" "$dest" 2>/dev/null || cp -a "$ep" "$dest"
+    done
+    stage dataset_targets ros2 run gran_sim generate_dataset --out "$OUT/data_targets" \
+      --design "$FINETUNE_DESIGN" --workers "$WORKERS" --engine "$ENGINE" \
+      $FINETUNE_DATASET_ARGS
+    MODEL="$OUT/model"
+    if [[ -f "$MODEL/metadata.json" ]]; then
+      echo "=== reproduce: model: kept $MODEL (delete it to fine-tune again)" >&2
+    else
+      stage finetune ros2 run gran_model train --data "$OUT/data_targets" --out "$MODEL" \
+        --init "$BASE" $FINETUNE_ARGS
+    fi
+    EVAL_DATA="$OUT/data_targets"
+    UNSEEN=(--unseen-by "$BASE")  # held out from the fine-tuning and from the base
+  else
+    MODEL="$BASE"
+  fi
+  stage model_evaluation ros2 run gran_model evaluate --model "$MODEL" --data "$EVAL_DATA" \
+    --out "$MODEL/evaluation" "${UNSEEN[@]}" $EVAL_ARGS
 fi
 MODEL="$(realpath "$MODEL")"
 if [[ -f "$OUT/targets/suite.json" ]]; then

@@ -17,14 +17,16 @@ MODEL = ROOT / "models" / "reference"
 STEPS = 90
 # Example 2 (mild slope). Whether feedback on the projected simulator state ends closer to the
 # target than open loop is a property of the model, not of the wiring: with the models before
-# it did (this test asserted it); with the present reference model (exact-SVD data, 24 Dec) it
-# does not, 4.954e-3 against 4.032e-3 m (A-D of these two runs; the lock-step
-# loop is deterministic, so the test reproduces them), and its subspace tracking error is
-# larger too (RMS 28.4 against 22.5 mm). So that claim is a strict xfail, which shows a model
-# that brings it back; the wiring (u = clip(u_bar + fb), |fb| <= max_feedback, the same plan
-# in both modes, the simulator applying the command) is asserted below, and the sign and
-# layout of the gains by the known answers of src/gran_ddp/test (feedback brings a disturbed
-# toy system closer to its nominal than open loop).
+# it did (this test asserted it); with the base model (exact-SVD data, 24 Dec) it did not,
+# 4.954e-3 against 4.032e-3 m, and with the present reference model (fine-tuned on the
+# targets' motion families, 25 Dec) it does not either, 4.496e-3 against 3.232e-3 m (A-D of
+# these two runs; the lock-step loop is deterministic, so the test reproduces them), its
+# subspace tracking error larger too (RMS 27.5 against 19.5 mm). So that claim is a strict
+# xfail, which shows a model that brings it back; the wiring (u = clip(u_bar + fb),
+# |fb| <= max_feedback, the same plan in both modes, the simulator applying the command) is
+# asserted below, and the sign and layout of the gains by the known answers of
+# src/gran_ddp/test (feedback brings a disturbed toy system closer to its nominal than open
+# loop).
 TARGET = "example2"
 pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
                                 reason="reference model missing")
@@ -111,7 +113,7 @@ def test_both_modes_execute_the_same_plan(runs):
 
 
 @pytest.mark.xfail(strict=True, reason="with the present reference model feedback ends at "
-                   "4.954e-3 m on example2 against 4.032e-3 m open loop (model, not wiring)")
+                   "4.496e-3 m on example2 against 3.232e-3 m open loop (model, not wiring)")
 def test_feedback_ends_closer_to_target_than_open_loop(runs):
     from gran_ddp.targets import load_target
     target = load_target(TARGET).positions

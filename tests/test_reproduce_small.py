@@ -1,6 +1,8 @@
 """`make reproduce` end to end on a tiny configuration (scripts/reproduce.sh with a 4-episode
-dataset of 150 particles, a 2-epoch model, 2 suite targets, open loop and MPC): every stage
-runs and is timed, every run succeeds and re-simulates bitwise for its settled score, the
+dataset of 150 particles, a 2-epoch base model fine-tuned for 1 epoch on a dataset that links
+those episodes and simulates 2 more, 2 suite targets, open loop and MPC): every stage runs and
+is timed, the fine-tuned model starts from the base and is evaluated without the base's
+training episodes, every run succeeds and re-simulates bitwise for its settled score, the
 results agree with the runs' own reports, and the README block splices and checks."""
 from __future__ import annotations
 
@@ -12,8 +14,8 @@ import pytest
 
 from rosutil import ROOT, node_env
 
-STAGES = ("dataset", "train", "model_evaluation", "targets", "baselines", "own_motion", "suite",
-          "settle")
+STAGES = ("dataset", "train", "dataset_targets", "finetune", "model_evaluation", "targets",
+          "baselines", "own_motion", "suite", "settle")
 
 
 @pytest.mark.slow
@@ -25,12 +27,30 @@ def test_reproduce_tiny_end_to_end(tmp_path):
                      "--set sim.controlled_steps=24",
         TRAIN_ARGS="--modes 4 --latent 16 --hidden 16 --mp-steps 1 --epochs 2 "
                    "--batch-size 16 --no-progress --threads 1",
+        FINETUNE_DESIGN="small_targets",
+        FINETUNE_DATASET_ARGS="--limit 6 --batch-size 4 --no-progress --set "
+                              "scene.n_particles=150 --set sim.controlled_steps=24",
+        FINETUNE_ARGS="--modes 4 --latent 16 --hidden 16 --mp-steps 1 --epochs 1 "
+                      "--batch-size 16 --no-progress --threads 1 --lr 1e-4",
         EVAL_ARGS="--split all", MODES="open_loop mpc", SUITE_ARGS="--max-iterations 2",
         TARGET_ARGS="--split eval --only jab_neg example1 --n-particles 150 --batch-size 2",
         OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     res = subprocess.run(["bash", str(ROOT / "scripts" / "reproduce.sh")], env=env,
                          capture_output=True, text=True, timeout=1500)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    base = json.loads((out / "model_base" / "metadata.json").read_text())
+    tuned = json.loads((out / "model" / "metadata.json").read_text())
+    assert tuned["training"]["init_model"] == base["model_id"]
+    assert (out / "data_targets" / "episodes").is_dir()
+    linked = [p for p in (out / "data" / "episodes").rglob("*.mcap")]
+    assert len(linked) == 4 and all(
+        (out / "data_targets" / "episodes" / p.relative_to(out / "data" / "episodes"))
+        .stat().st_ino == p.stat().st_ino for p in linked)  # linked, not simulated again
+    evaluation = json.loads((out / "model" / "evaluation" / "evaluation.json").read_text())
+    # --split all (EVAL_ARGS) less the base's training episodes: the 2 it never had at least
+    assert "unseen by model_base" in evaluation["selection"], evaluation["selection"]
+    assert len(evaluation["episodes"]) >= 2
+    assert not set(base["training"]["train_episodes"]) & set(evaluation["episodes"])
     doc = json.loads((results / "results.json").read_text())
     assert set(doc["timings"]) == set(STAGES) and all(v > 0 for v in doc["timings"].values())
     assert doc["modes"] == ["open_loop", "mpc"]

@@ -178,17 +178,29 @@ def augmented_targets_design() -> list[EpisodeSpec]:
     return augmented_design() + target_motions_design()
 
 
+def small_targets_design() -> list[EpisodeSpec]:
+    """small (8) plus one target-motion episode per family (4, widths 0.35 / 0.45, seeds from
+    30000 as target_motions'), 12 episodes: the fine-tuning data of tests and demos."""
+    specs = small_design()
+    for k, fam in enumerate(MOTION_FAMILIES[:4]):
+        w = (0.35, 0.45)[k % 2]
+        specs.append(EpisodeSpec(f"ts{k:04d}_w{round(w * 1000):03d}_{fam}0", w, 0.0, 0.0,
+                                 30_000 + k, fam))
+    return specs
+
+
 DESIGNS = {"default": default_design, "medium": medium_design, "small": small_design,
            "planner": planner_design, "augmented": augmented_design,
            "planner_more": planner_more_design, "augmented_plus": augmented_plus_design,
            "target_motions": target_motions_design,
-           "augmented_targets": augmented_targets_design}
+           "augmented_targets": augmented_targets_design,
+           "small_targets": small_targets_design}
 
 
 def get_design(name: str) -> list[EpisodeSpec]:
     """Design by name: "default" (324), "medium" (48), "small" (8), "planner" (96),
     "augmented" (420), "planner_more" (192), "augmented_plus" (612), "target_motions"
-    (144) or "augmented_targets" (564)."""
+    (144), "augmented_targets" (564) or "small_targets" (12)."""
     if name not in DESIGNS:
         raise ValueError(f"design {name!r} is unknown: choose one of {sorted(DESIGNS)}")
     return DESIGNS[name]()

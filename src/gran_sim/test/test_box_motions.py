@@ -105,3 +105,19 @@ def test_target_motions_design():
         assert abs(vel[-1, 0]) < 1e-12
     aug, both = get_design("augmented"), get_design("augmented_targets")
     assert both == aug + tm and len({s.episode_id for s in both}) == 564
+
+
+def test_small_targets_design_extends_small_with_each_family():
+    """The tests' fine-tuning data (make reproduce's tiny run): small's 8 episodes first, in
+    order (so a --limit run of small is a prefix of it and its episodes can be linked), then
+    one target-motion episode per family, with ids no other design uses."""
+    small, st = get_design("small"), get_design("small_targets")
+    assert st[:8] == small and len(st) == 12
+    extra = st[8:]
+    assert [s.family for s in extra] == list(MOTION_FAMILIES)
+    assert all(s.episode_id.startswith("ts") for s in extra)
+    ids_elsewhere = {s.episode_id for s in get_design("augmented_targets")}
+    assert not {s.episode_id for s in extra} & ids_elsewhere
+    for s in extra:
+        _, vel = box_trajectory(s.accels(95, 6, T), T)
+        assert abs(vel[-1, 0]) < 1e-12
