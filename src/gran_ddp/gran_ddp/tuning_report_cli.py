@@ -202,6 +202,12 @@ def _between(pair: list[str], baseline: list[str] | None) -> int:
               f"{r['worse']}/{r['ties']}, median B - A {r['median_diff_mm']:+.2f} mm "
               f"[{r['ci_mm'][0]:+.2f}, {r['ci_mm'][1]:+.2f}], p = {r['sign_test_p']:.3f}"
               f"{', clear gain' if r['clear_gain'] else ''}")
+        m = r["by_motion"]
+        print(f"{'':9s} by motion (B - A averaged over each motion's scenes, {m['motions']} "
+              f"motions): B better / worse / tied {m['better']}/{m['worse']}/{m['ties']}, "
+              f"median {m['median_diff_mm']:+.2f} mm [{m['ci_mm'][0]:+.2f}, "
+              f"{m['ci_mm'][1]:+.2f}], p = {m['sign_test_p']:.4f}"
+              f"{', clear gain' if m['clear_gain'] else ''}")
     return 0
 
 

@@ -245,8 +245,10 @@ def run_differences(runs_a: list[dict[str, Any]], runs_b: list[dict[str, Any]],
     ``setting`` if given), e.g. the same loops on two host kinds or with two models: how far
     their A-D lie apart (median and largest |B - A| [mm], the target of the largest, how many
     are bit-identical) and B against A as :func:`paired_comparison` reports it (better /
-    worse / tied, median of B - A [mm], its 95 % interval, sign-test p, ``clear_gain``).
-    Failed runs are skipped."""
+    worse / tied, median of B - A [mm], its 95 % interval, sign-test p, ``clear_gain``),
+    and under ``by_motion`` the same over motions (:func:`motion_of`): B - A averaged over
+    each motion's scenes, one difference per motion, since the scenes of one motion are
+    not independent draws of the motions a suite holds. Failed runs are skipped."""
     def index(runs):
         return {(setting_key(r["setting"]), r["target"], r["mode"]): r["A_D_mm"] for r in runs
                 if "error" not in r and (setting is None or r["setting"] == setting)}
@@ -262,5 +264,15 @@ def run_differences(runs_a: list[dict[str, Any]], runs_b: list[dict[str, Any]],
                     "max_abs_diff_mm": float(d[i]), "max_target": keys[i][1],
                     "median_a_mm": float(np.median([a[k] for k in keys])),
                     "median_b_mm": float(np.median([b[k] for k in keys])),
-                    **_paired_stats(diff, alpha)})
+                    **_paired_stats(diff, alpha),
+                    "by_motion": _motion_stats(keys, diff, alpha)})
     return out
+
+
+def _motion_stats(keys: list[tuple], diff: np.ndarray, alpha: float) -> dict[str, Any]:
+    """:func:`_paired_stats` of the per-motion means of ``diff`` [mm] (keys[i][1] = target)."""
+    groups: dict[str, list[float]] = {}
+    for k, d in zip(keys, diff):
+        groups.setdefault(motion_of(k[1]), []).append(float(d))
+    means = np.array([np.mean(v) for v in groups.values()])
+    return {"motions": len(groups), **_paired_stats(means, alpha)}

@@ -317,3 +317,28 @@ def test_between_reports_how_far_two_sweeps_runs_differ(tmp_path, capsys):
     assert "share no run of setting control=9" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # --sweeps without --out
         main(["--sweeps", str(a)])
+
+
+def test_between_by_motion_averages_each_motions_scenes(tmp_path, capsys):
+    """Scenes of one motion count once: motion m0 (3 scenes) 1 mm better in each, m1 (3
+    scenes) 3 mm worse in one and unchanged in two, m2 (its only scene) 0.5 mm better. By
+    scene that is 4 better / 1 worse / 2 tied; by motion the means are -1, +1 and -0.5:
+    2 better / 1 worse, median -0.5 mm, sign-test p = 1 (exact, 3 motions)."""
+    from gran_ddp.tuning_report_cli import main
+    from gran_ddp.tuning_stats import run_differences
+
+    names = ["m0", "m0_r1", "m0_r2", "m1", "m1_r1", "m1_r2", "m2"]
+    runs = _runs({0.03: [5.0] * 7}, names=names)
+    moved = [{**r, "A_D_mm": r["A_D_mm"] + d}
+             for r, d in zip(runs, [-1.0, -1.0, -1.0, 3.0, 0.0, 0.0, -0.5])]
+    (row,) = run_differences(runs, moved)
+    assert (row["better"], row["worse"], row["ties"]) == (4, 1, 2)
+    m = row["by_motion"]
+    assert m["motions"] == 3 and (m["better"], m["worse"], m["ties"]) == (2, 1, 0)
+    assert m["median_diff_mm"] == pytest.approx(-0.5)
+    assert m["sign_test_p"] == pytest.approx(1.0) and not m["clear_gain"]
+    a = _write_sweep(tmp_path / "a", runs, model="models/m")
+    b = _write_sweep(tmp_path / "b", moved, model="models/m")
+    assert main(["--between", str(a), str(b)]) == 0
+    assert "by motion (B - A averaged over each motion's scenes, 3 motions): B better / " \
+           "worse / tied 2/1/0, median -0.50 mm" in capsys.readouterr().out
