@@ -103,6 +103,16 @@ if [[ -z "$MODEL" ]]; then
     stage dataset_targets ros2 run gran_sim generate_dataset --out "$OUT/data_targets" \
       --design "$FINETUNE_DESIGN" --workers "$WORKERS" --engine "$ENGINE" \
       $FINETUNE_DATASET_ARGS
+    # the linked episodes are only valid if both datasets share simulator and configuration
+    python3 - "$OUT/data/manifest.json" "$OUT/data_targets/manifest.json" <<'PY'
+import json, sys
+a, b = (json.load(open(p)) for p in sys.argv[1:3])
+for key in ("config_hash", "sim_version"):
+    if a.get(key) != b.get(key):
+        sys.exit(f"reproduce: {sys.argv[2]} has {key} {b.get(key)!r} but the linked episodes "
+                 f"of {sys.argv[1]} have {a.get(key)!r}: give FINETUNE_DATASET_ARGS the same "
+                 "--set/--material options as DATASET_ARGS, or delete data_targets")
+PY
     MODEL="$OUT/model"
     if [[ -f "$MODEL/metadata.json" ]]; then
       echo "=== reproduce: model: kept $MODEL (delete it to fine-tune again)" >&2
