@@ -20,13 +20,11 @@ ros2 run gran_sim generate_dataset --out "$DATA" --design "$DESIGN" --workers "$
 # shellcheck disable=SC2046
 ros2 run gran_model train --data "$DATA" --out "$BASE" $(cat "$ROOT/models/reference.args")
 ros2 run gran_model evaluate --model "$BASE" --data "$DATA" --out "$BASE/evaluation"
-mkdir -p "$DATA_TARGETS/episodes"
-for ep in "$DATA/episodes"/*/; do
-  dest="$DATA_TARGETS/episodes/$(basename "$ep")"
-  [[ -e "$dest" ]] || cp -al "$ep" "$dest" 2>/dev/null || cp -a "$ep" "$dest"
-done
+. "$ROOT/scripts/finetune_data.sh"
+link_episodes "$DATA" "$DATA_TARGETS"
 ros2 run gran_sim generate_dataset --out "$DATA_TARGETS" --design "$FINETUNE_DESIGN" \
   --workers "$WORKERS" --batch-size 16
+check_linked_data "$DATA" "$DATA_TARGETS" "delete $DATA_TARGETS and run again"
 # shellcheck disable=SC2046
 ros2 run gran_model train --data "$DATA_TARGETS" --out "$OUT" --init "$BASE" \
   $(cat "$ROOT/models/finetune.args")

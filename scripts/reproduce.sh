@@ -38,6 +38,7 @@ cd "$ROOT"
 set +u; . ./env.sh; set -u
 # a domain id leased for this run (scripts/lease_domain.sh): no other run on the host shares it
 . "$ROOT/scripts/lease_domain.sh"
+. "$ROOT/scripts/finetune_data.sh"
 lease_ros_domain "${ROS_DOMAIN_ID:-}"
 OUT="$(realpath -m "${OUT:-$ROOT/runs/reproduce}")"
 RESULTS="$(realpath -m "${RESULTS:-$ROOT/results}")"
@@ -92,27 +93,13 @@ if [[ -z "$MODEL" ]]; then
   EVAL_DATA="$OUT/data"
   UNSEEN=()
   if [[ "$FINETUNE" == 1 ]]; then
-    # the fine-tuning data holds DESIGN's episodes: link them (same simulator, config and
-    # seeds; generate_dataset checks the manifest) and simulate only the new ones
-    mkdir -p "$OUT/data_targets/episodes"
-    for ep in "$OUT/data/episodes"/*/; do
-      [[ -d "$ep" ]] || continue
-      dest="$OUT/data_targets/episodes/$(basename "$ep")"
-      [[ -e "$dest" ]] || cp -al "$ep" "$dest" 2>/dev/null || cp -a "$ep" "$dest"
-    done
+    # the fine-tuning data holds DESIGN's episodes: linked, then only the new ones simulated
+    link_episodes "$OUT/data" "$OUT/data_targets"
     stage dataset_targets ros2 run gran_sim generate_dataset --out "$OUT/data_targets" \
       --design "$FINETUNE_DESIGN" --workers "$WORKERS" --engine "$ENGINE" \
       $FINETUNE_DATASET_ARGS
-    # the linked episodes are only valid if both datasets share simulator and configuration
-    python3 - "$OUT/data/manifest.json" "$OUT/data_targets/manifest.json" <<'PY'
-import json, sys
-a, b = (json.load(open(p)) for p in sys.argv[1:3])
-for key in ("config_hash", "sim_version"):
-    if a.get(key) != b.get(key):
-        sys.exit(f"reproduce: {sys.argv[2]} has {key} {b.get(key)!r} but the linked episodes "
-                 f"of {sys.argv[1]} have {a.get(key)!r}: give FINETUNE_DATASET_ARGS the same "
-                 "--set/--material options as DATASET_ARGS, or delete data_targets")
-PY
+    check_linked_data "$OUT/data" "$OUT/data_targets" "reproduce: give FINETUNE_DATASET_ARGS \
+the same --set/--material options as DATASET_ARGS, or delete data_targets"
     MODEL="$OUT/model"
     if [[ -f "$MODEL/metadata.json" ]]; then
       echo "=== reproduce: model: kept $MODEL (delete it to fine-tune again)" >&2

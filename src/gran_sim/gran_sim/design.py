@@ -182,7 +182,7 @@ def small_targets_design() -> list[EpisodeSpec]:
     """small (8) plus one target-motion episode per family (4, widths 0.35 / 0.45, seeds from
     30000 as target_motions'), 12 episodes: the fine-tuning data of tests and demos."""
     specs = small_design()
-    for k, fam in enumerate(MOTION_FAMILIES[:4]):
+    for k, fam in enumerate(MOTION_FAMILIES):
         w = (0.35, 0.45)[k % 2]
         specs.append(EpisodeSpec(f"ts{k:04d}_w{round(w * 1000):03d}_{fam}0", w, 0.0, 0.0,
                                  30_000 + k, fam))
