@@ -52,6 +52,9 @@ __all__ = [
     "EVAL_SUITE",
     "FAMILIES",
     "TUNING_REPLICATES",
+    "SUITE_SPLITS",
+    "TUNING_OSCILLATIONS",
+    "TUNING_OSCILLATION_SCENES",
     "TUNING_REPLICATES_MORE",
     "TUNING_SET",
     "MotionSpec",
@@ -64,6 +67,8 @@ __all__ = [
 
 FAMILIES = ("push", "stop_and_go", "reversal", "oscillation", "preset")
 SPLITS = ("eval", "tuning")
+# what suite_specs (and make_targets --split) take
+SUITE_SPLITS = ("eval", "tuning", "all", "replicates", "replicates_more", "oscillations")
 WORKSPACE = (0.2, 0.8)  # [m] box x range (gran_ddp.costs.CostWeights defaults)
 BOX_START = 0.5  # [m]
 A_MAX = 8.0  # [m/s^2] planner bound |u| <= u_max (presets may exceed it, see below)
@@ -260,6 +265,29 @@ TUNING_REPLICATES: tuple[MotionSpec, ...] = tuple(
 TUNING_REPLICATES_MORE: tuple[MotionSpec, ...] = tuple(
     replicate(s, r) for r in range(REPLICATES + 1, 2 * REPLICATES + 1) for s in TUNING_SET)
 
+# oscillations for the tuning set (added 25 Dec 2026, make_targets --suite --split
+# oscillations, written to <out>/tuning and <out>/tuning_replicates of their own root; not
+# part of "all"): the evaluation suite's 16 targets hold 5 oscillations, the 13 tuning motions
+# 2, and on the suite the default model lost most on oscillations while the tuning set saw it
+# gain (README, "Learned model"). With these 5 motions (each with replicates 1 and 2) the
+# tuning motions are 7 oscillations of 18, weighted as the suite's (5 of 16). Frequencies,
+# amplitudes, directions, widths and seeds differ from the suite's; a peak |a| = 2 pi^2 f^2 d.
+TUNING_OSCILLATIONS: tuple[MotionSpec, ...] = (
+    MotionSpec("tune_osc_1p75_large", "oscillation", 1, {"f": 1.75, "d": 0.10, "periods": 1},
+               0.35, 214, "tuning", "one 1.75 Hz swing of 0.10 m toward +x"),
+    MotionSpec("tune_osc_2p25_mid", "oscillation", 1, {"f": 2.25, "d": 0.045, "periods": 2},
+               0.30, 215, "tuning", "two 2.25 Hz swings of 0.045 m toward +x"),
+    MotionSpec("tune_osc_3p5_small", "oscillation", -1, {"f": 3.5, "d": 0.02, "periods": 3},
+               0.45, 216, "tuning", "three 3.5 Hz swings of 0.02 m toward -x"),
+    MotionSpec("tune_osc_1p1_large", "oscillation", -1, {"f": 1.1, "d": 0.13, "periods": 1},
+               0.40, 217, "tuning", "one 1.1 Hz swing of 0.13 m toward -x"),
+    MotionSpec("tune_osc_2_tiny", "oscillation", -1, {"f": 2.0, "d": 0.015, "periods": 2},
+               0.35, 218, "tuning", "two 2 Hz swings of 0.015 m toward -x (low amplitude)"),
+)
+TUNING_OSCILLATION_SCENES: tuple[MotionSpec, ...] = (
+    *TUNING_OSCILLATIONS,
+    *(replicate(s, r) for r in range(1, REPLICATES + 1) for s in TUNING_OSCILLATIONS))
+
 PRESET_SPECS: tuple[MotionSpec, ...] = (
     MotionSpec("example1", "preset", 1, {}, 0.40, 0, "eval",
                "steep slope: slow push to +x, hard stop (-9 m/s^2, above u_max = 8)"),
@@ -271,11 +299,10 @@ assert tuple(s.name for s in PRESET_SPECS) == PRESETS
 
 def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[MotionSpec]:
     """Specs of ``split`` ("eval": the suite and the presets, "tuning", "all" = both,
-    "replicates": TUNING_REPLICATES, "replicates_more": TUNING_REPLICATES_MORE), optionally
-    only those named in ``only``."""
-    if split not in ("eval", "tuning", "all", "replicates", "replicates_more"):
-        raise TargetError(f"split must be 'eval', 'tuning', 'all', 'replicates' or "
-                          f"'replicates_more', got {split!r}")
+    "replicates": TUNING_REPLICATES, "replicates_more": TUNING_REPLICATES_MORE,
+    "oscillations": TUNING_OSCILLATION_SCENES), optionally only those named in ``only``."""
+    if split not in SUITE_SPLITS:
+        raise TargetError(f"split must be one of {list(SUITE_SPLITS)}, got {split!r}")
     specs = []
     if split in ("eval", "all"):
         specs += [*EVAL_SUITE, *PRESET_SPECS]
@@ -285,6 +312,8 @@ def suite_specs(split: str = "all", only: Sequence[str] | None = None) -> list[M
         specs += list(TUNING_REPLICATES)
     if split == "replicates_more":
         specs += list(TUNING_REPLICATES_MORE)
+    if split == "oscillations":
+        specs += list(TUNING_OSCILLATION_SCENES)
     if only:
         known = {s.name for s in specs}
         missing = sorted(set(only) - known)

@@ -11,6 +11,7 @@ gran_ddp.target_suite, written to <out>/eval/*.npz, <out>/tuning/*.npz and the m
 
     make_targets --suite --out targets/suite             # all 29 targets
     make_targets --suite --split replicates --out targets/replicates   # 26 tuning replicates
+    make_targets --suite --split oscillations --out targets/oscillations   # 15 scenes
     make_targets --suite --out /tmp/t --split tuning --only tune_osc --n-particles 200
 """
 from __future__ import annotations
@@ -19,6 +20,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from gran_ddp.target_suite import SUITE_SPLITS
 from gran_ddp.targets import PRESET_DIR, PRESETS, make_target, preset_motion
 
 DESCRIPTIONS = {"example1": "steep slope: slow push to +x, hard stop",
@@ -41,11 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--suite", action="store_true",
                         help="make the evaluation suite and tuning set instead of the presets")
     parser.add_argument("--split", default="all",
-                        choices=["all", "eval", "tuning", "replicates", "replicates_more"],
+                        choices=list(SUITE_SPLITS),
                         help="with --suite: which targets (replicates: the tuning motions "
                              "in two other widths and seeds each, to <out>/tuning_replicates; "
-                             "replicates_more: replicates 3 and 4, the same folder; neither "
-                             "is part of all)")
+                             "replicates_more: replicates 3 and 4, the same folder; "
+                             "oscillations: 5 more oscillation tuning motions to <out>/tuning "
+                             "with replicates 1 and 2 to <out>/tuning_replicates, for a root "
+                             "of their own; none of these is part of all)")
     parser.add_argument("--batch-size", type=int, default=8,
                         help="with --suite: episodes simulated together")
     args = parser.parse_args(argv)

@@ -195,8 +195,8 @@ def test_tuning_replicates_are_the_tuning_motions_in_other_scenes():
         assert r1.width != r2.width and r1.seed != r2.seed
     with pytest.raises(TargetError, match="only tuning motions are replicated"):
         replicate(EVAL_SUITE[0], 1)
-    with pytest.raises(TargetError, match="split must be 'eval', 'tuning', 'all', "
-                       "'replicates' or 'replicates_more', got 'x'"):
+    with pytest.raises(TargetError, match=r"split must be one of \['eval', 'tuning', 'all', "
+                       r"'replicates', 'replicates_more', 'oscillations'\], got 'x'"):
         suite_specs("x")
 
 
@@ -217,6 +217,40 @@ def test_more_replicates_cover_every_width_with_new_seeds():
         assert scenes[3].width == b.width and scenes[3].seed == b.seed + 300
         assert all(spec_folder(s) == "tuning_replicates" for s in scenes[1:])
 
+
+
+def test_oscillation_tuning_motions_weight_the_tuning_set_as_the_suite():
+    """The 5 added oscillation motions (3 scenes each) are valid, new and held out: they end
+    at rest inside the workspace within u_max, no name, seed or (f, d, periods) repeats a
+    suite or tuning target's, and with them the tuning motions oscillate in about the share
+    the evaluation suite does (7 of 18 against 5 of 16)."""
+    from gran_ddp.target_suite import (
+        TUNING_OSCILLATION_SCENES,
+        TUNING_OSCILLATIONS,
+        check_motion,
+    )
+
+    assert suite_specs("oscillations") == list(TUNING_OSCILLATION_SCENES)
+    assert len(TUNING_OSCILLATION_SCENES) == 3 * len(TUNING_OSCILLATIONS) == 15
+    others = [*suite_specs("all"), *TUNING_REPLICATES, *TUNING_REPLICATES_MORE]
+    seeded = [s for s in [*others, *TUNING_OSCILLATION_SCENES] if s.family != "preset"]
+    assert len({s.seed for s in seeded}) == len(seeded)
+    assert not {s.name for s in TUNING_OSCILLATION_SCENES} & {s.name for s in others}
+    params = {tuple(sorted(s.params.items())) for s in others if s.family == "oscillation"}
+    for s in TUNING_OSCILLATION_SCENES:
+        assert s.family == "oscillation" and s.split == "tuning"
+        assert tuple(sorted(s.params.items())) not in params
+        info = check_motion(s, s.accels(90, 1 / 60), 1 / 60)
+        assert info["final_speed"] < 1e-9 and info["peak_accel"] <= 8.0
+        assert spec_folder(s) == ("tuning_replicates" if s.replicate_of else "tuning")
+    for b in TUNING_OSCILLATIONS:
+        widths = {s.width for s in TUNING_OSCILLATION_SCENES if motion_of(s.name) == b.name}
+        assert len(widths) == 3
+    osc_tuning = sum(s.family == "oscillation" for s in [*TUNING_SET, *TUNING_OSCILLATIONS])
+    osc_eval = sum(s.family == "oscillation" for s in suite_specs("eval"))
+    n_tuning, n_eval = len(TUNING_SET) + len(TUNING_OSCILLATIONS), len(suite_specs("eval"))
+    assert (osc_tuning, n_tuning, osc_eval, n_eval) == (7, 18, 5, 16)
+    assert abs(osc_tuning / n_tuning - osc_eval / n_eval) < 0.1
 
 def _write_sweep(path, runs, **fields):
     path.mkdir(parents=True, exist_ok=True)
