@@ -21,10 +21,13 @@ compares two sweeps instead (nothing written): per mode, over the runs both hold
 against A target by target (better / worse, median difference with its interval, sign test,
 clear gain; gran_ddp.tuning_stats.run_differences): the same closed loops on two host kinds,
 or with two models (A and B may each be several sweeps joined by commas, merged as above).
+``--targets PATTERN ...`` keeps only the runs whose target name matches one of the shell
+patterns (e.g. 'tune_osc*': a family's motions and their replicates).
 """
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import sys
 from pathlib import Path
@@ -138,9 +141,14 @@ def main(argv: list[str] | None = None) -> int:
                         "of this setting (no NAME=VALUE: the defaults' setting {}), e.g. "
                         "when the MPC sweep swept only MPC; default: the same setting's")
     p.add_argument("--out", help="directory for tuning.json and tuning.md (with --sweeps)")
+    p.add_argument("--targets", nargs="+", metavar="PATTERN",
+                   help="with --between: only targets whose name matches one of these shell "
+                        "patterns (e.g. 'tune_osc*')")
     args = p.parse_args(argv)
+    if args.targets and not args.between:
+        p.error("--targets works with --between only")
     if args.between:
-        return _between(args.between, args.baseline)
+        return _between(args.between, args.baseline, args.targets)
     if not args.out:
         p.error("--out is required with --sweeps")
     from gran_ddp.tuning import report, write_report
@@ -173,7 +181,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _between(pair: list[str], baseline: list[str] | None) -> int:
+def select_targets(runs: list[dict], patterns: list[str] | None) -> list[dict]:
+    """The runs whose target matches one of the shell ``patterns`` (all runs for None)."""
+    if not patterns:
+        return runs
+    return [r for r in runs if any(fnmatch.fnmatchcase(r["target"], q) for q in patterns)]
+
+
+def _between(pair: list[str], baseline: list[str] | None,
+             targets: list[str] | None = None) -> int:
     from gran_ddp.tuning_stats import run_differences
 
     try:
@@ -182,12 +198,13 @@ def _between(pair: list[str], baseline: list[str] | None) -> int:
             names = [n for n in side.split(",") if n]
             sweeps = [load_sweep(n) for n in names]
             runs, identity = merge(sweeps, names)
-            sides.append((runs, identity))
+            sides.append((select_targets(runs, targets), identity))
         (ra, ia), (rb, ib) = sides
         rows = run_differences(ra, rb, parse_setting(baseline))
         if not rows:
             raise ValueError(f"{pair[0]} and {pair[1]} share no run"
-                             + (f" of setting {' '.join(baseline)}" if baseline else ""))
+                             + (f" of setting {' '.join(baseline)}" if baseline else "")
+                             + (f" of a target matching {targets}" if targets else ""))
     except ValueError as err:
         print(f"tuning_report: {err}", file=sys.stderr)
         return 2

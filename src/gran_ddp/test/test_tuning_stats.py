@@ -376,3 +376,13 @@ def test_between_by_motion_averages_each_motions_scenes(tmp_path, capsys):
     assert main(["--between", str(a), str(b)]) == 0
     assert "by motion (B - A averaged over each motion's scenes, 3 motions): B better / " \
            "worse / tied 2/1/0, median -0.50 mm" in capsys.readouterr().out
+    # --targets keeps the matching targets only: m1 and its replicates are 1 worse / 2 tied
+    assert main(["--between", str(a), str(b), "--targets", "m1*"]) == 0
+    out = capsys.readouterr().out
+    assert "3 runs in both" in out and "B better / worse / tied 0/1/2" in out
+    assert main(["--between", str(a), str(b), "--targets", "m2", "m0"]) == 0
+    assert "2 runs in both" in capsys.readouterr().out  # m0 (not its replicates) and m2
+    assert main(["--between", str(a), str(b), "--targets", "zz*"]) == 2
+    assert "share no run of a target matching ['zz*']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # --targets needs --between
+        main(["--sweeps", str(a), "--out", str(tmp_path / "o"), "--targets", "m1*"])
