@@ -151,6 +151,32 @@ def test_column_collapse_convergence(material, a, cells):
         f"{r2:.3f}, change {r2 / r1 - 1:+.1%}")
 
 
+# One run's runout is a draw: the collapse amplifies the jitter of the particle lattice
+# (reset seed). Over 5 seeds (bench/collapse_seeds.py, 25 Dec, AVX-512 AMD EPYC) NGF's r
+# has a standard deviation of 0.7 / 1.9 / 0.5 % at L0/dx = 20 / 40 / 80 (a = 1) and 0.6 /
+# 0.9 % at 20 / 40 (a = 2): a single pair of runs can differ by a few per cent by the seed.
+SEEDS = (1, 2, 3, 4, 5)
+SEED_MEAN_CONVERGENCE = [
+    ("ngf", 2.0, 20),  # 3.117 -> 2.987, -4.19 % +- 0.46 (one seed on 24 Dec: -5.2 %)
+    pytest.param("ngf", 1.0, 40, marks=pytest.mark.xfail(strict=True, reason=(
+        "seed means 1.458 -> 1.361 (-6.7 % +- 0.9) from L0/40 to L0/80, not seed noise; "
+        "not the nonlocal term (A = 0 the same) nor the substep; cause open"))),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material,a,cells", SEED_MEAN_CONVERGENCE)
+def test_column_collapse_convergence_of_seed_means(material, a, cells):
+    """The mean runout over 5 lattice seeds changes by <= 5 % from L0/dx = cells to 2 cells
+    (L0 = 0.10 m; the single-seed test above compares two draws). 15-45 min a case."""
+    means = [float(np.mean([column_collapse(material, a, 0.10, c, seed=s).r for s in SEEDS]))
+             for c in (cells, 2 * cells)]
+    change = means[1] / means[0] - 1.0
+    assert abs(change) <= 0.05, (
+        f"{material} a={a}: mean r over seeds {SEEDS}: L0/{cells} {means[0]:.3f}, "
+        f"L0/{2 * cells} {means[1]:.3f}, change {change:+.1%}")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("material", ["ngf", "dp"])
 def test_apic_runout_unconverged(material):

@@ -1,0 +1,173 @@
+"""Seed-to-seed spread of the column-collapse runout, and convergence on seed means.
+
+A column's particles start on a jittered lattice (`sim.reset(seed)`); the collapse
+amplifies that jitter, so one run's runout r is a draw. Issue 9's convergence rule (r changes
+by <= 5 % from dx to dx/2) compares two draws unless the seed spread is known. For each
+(material, a, L0/dx) this runs `gran_sim.validation.column_collapse(material, a, L0, cells,
+seed=s)` for every seed; one JSON line per run, then per case the mean, standard deviation
+and standard error of r, and per halving the change of the means with its standard error
+(sqrt(se1^2 + se2^2) / mean1, independent seeds).
+
+Usage::
+
+    PYTHONPATH=src/gran_common:src/gran_sim python bench/collapse_seeds.py \\
+        --materials ngf --a 1 2 --cells 20 40 --seeds 1 2 3 4 5 \\
+        [--json bench/results/collapse_seeds.json]
+    python bench/collapse_seeds.py --merge A.json B.json   # changes across runs' files
+
+--merge reads the summaries of earlier runs' JSON files (e.g. one run per resolution, run
+in parallel) and prints the change of the means per halving for every (material, a) they
+share, without simulating.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gran_common.threads import apply_thread_policy
+
+QUANTILES = (0.9, 0.95, 0.98, 0.99, 0.995)
+
+
+def summarize(rs: list[float]) -> dict:
+    """Mean, sample standard deviation and standard error of runouts (>= 2 values)."""
+    if len(rs) < 2:
+        raise ValueError(f"need >= 2 runouts for a spread, got {len(rs)}")
+    mean = statistics.fmean(rs)
+    std = statistics.stdev(rs)
+    return {"n": len(rs), "mean": mean, "std": std, "se": std / math.sqrt(len(rs)),
+            "min": min(rs), "max": max(rs)}
+
+
+def change(a: dict, b: dict) -> dict:
+    """Change of the mean runout from summary a to summary b [%], with its standard error."""
+    return {"change_pct": 100.0 * (b["mean"] - a["mean"]) / a["mean"],
+            "se_pct": 100.0 * math.hypot(a["se"], b["se"]) / a["mean"]}
+
+
+def merge(paths: list[str]) -> list[dict]:
+    """Changes of the mean runout between consecutive resolutions of every (material, a, L0)
+    in the summaries of ``paths`` (collapse_seeds JSON files); refuses a case whose summary
+    two files both hold, naming it."""
+    cases: dict[tuple, dict[int, dict]] = {}
+    fronts: dict[tuple, dict[str, list[float]]] = {}  # (case, cells) -> quantile -> runs
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        for line in data["lines"]:
+            key = (line.get("material"), line.get("a"), line.get("L0", 0.10))
+            if "r_q" in line:
+                for q, v in line["r_q"].items():
+                    fronts.setdefault((*key, line["cells"]), {}).setdefault(q, []).append(v)
+            if "summary" not in line:
+                continue
+            if line["cells"] in cases.setdefault(key, {}):
+                raise ValueError(f"{path}: {key} at L0/dx = {line['cells']} is in two files")
+            cases[key][line["cells"]] = line["summary"]
+    out = []
+    for (material, a, L0), by_cells in sorted(cases.items()):
+        cells = sorted(by_cells)
+        for c1, c2 in zip(cells, cells[1:]):
+            row = {"material": material, "a": a, "L0": L0, "from_cells": c1, "cells": c2,
+                   "mean_from": by_cells[c1]["mean"], "mean": by_cells[c2]["mean"],
+                   **change(by_cells[c1], by_cells[c2])}
+            f1, f2 = fronts.get((material, a, L0, c1)), fronts.get((material, a, L0, c2))
+            if f1 and f2:  # the front at each mass quantile: seed means and their change
+                row["quantiles"] = {
+                    q: {"mean_from": statistics.fmean(f1[q]), "mean": statistics.fmean(f2[q]),
+                        "change_pct": 100.0 * (statistics.fmean(f2[q])
+                                               / statistics.fmean(f1[q]) - 1.0)}
+                    for q in sorted(set(f1) & set(f2))}
+            out.append(row)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--materials", nargs="+", default=["ngf"], choices=["ngf", "dp"])
+    p.add_argument("--a", nargs="+", type=float, default=[1.0, 2.0])
+    p.add_argument("--L0", type=float, default=0.10, help="column width [m]")
+    p.add_argument("--cells", nargs="+", type=int, default=[20, 40], help="L0/dx, ascending")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
+    p.add_argument("--json", default="", help="write every line to this JSON file too")
+    p.add_argument("--flip-ratio", type=float, default=None,
+                   help="solver.flip_ratio of every run (default: the simulator's, 0.99)")
+    p.add_argument("--positions", default="",
+                   help="save every run's final positions [n, 2] [m] to DIR/<case>.npz")
+    p.add_argument("--merge", nargs="+", metavar="FILE",
+                   help="only print the changes across these files' summaries")
+    args = p.parse_args(argv)
+    if args.merge:
+        try:
+            for d in merge(args.merge):
+                print(json.dumps(d))
+        except (OSError, ValueError, KeyError) as err:
+            print(f"collapse_seeds: {err}", file=sys.stderr)
+            return 2
+        return 0
+    if len(set(args.seeds)) != len(args.seeds):
+        p.error(f"--seeds {args.seeds}: distinct seeds (two or more for a spread)")
+    if sorted(args.cells) != args.cells or len(set(args.cells)) != len(args.cells):
+        p.error(f"--cells {args.cells}: distinct values in ascending order")
+    apply_thread_policy(1)
+    from gran_sim.validation import column_collapse, mu_i_runout
+    from gran_sim.version import host_signature, simulator_version
+
+    overrides = ({"solver": {"flip_ratio": args.flip_ratio}} if args.flip_ratio is not None
+                 else None)
+    lines: list[dict] = []
+
+    def emit(d: dict) -> None:
+        lines.append(d)
+        print(json.dumps(d), flush=True)
+
+    for material in args.materials:
+        for a in args.a:
+            prev = None
+            for cells in args.cells:
+                rs = []
+                for seed in args.seeds:
+                    t0 = time.time()
+                    res = column_collapse(material, a, args.L0, cells, seed=seed,
+                                          overrides=overrides)
+                    rs.append(res.r)
+                    wall = -(args.L0 * (1.0 + 1.3 * mu_i_runout(a)) + 4.0 * res.dx) / 2.0
+                    x = res.positions[:, 0] - wall  # column_collapse's box, left wall
+                    emit({"material": material, "a": a, "L0": args.L0, "cells": cells,
+                          "seed": seed, "r": res.r, "h_ratio": res.h_ratio,
+                          # the front at other mass quantiles (r uses 0.995)
+                          "r_q": {str(q): float(np.quantile(x, q)) / args.L0 - 1.0
+                                  for q in QUANTILES},
+                          "wall_s": round(time.time() - t0, 1)})
+                    if args.positions:
+                        Path(args.positions).mkdir(parents=True, exist_ok=True)
+                        np.savez_compressed(
+                            Path(args.positions) / f"{material}_a{a:g}_c{cells}_s{seed}.npz",
+                            positions=res.positions, dx=res.dx, L0=args.L0, a=a)
+                if len(rs) < 2:  # one seed: no spread, no summary
+                    continue
+                s = summarize(rs)
+                emit({"material": material, "a": a, "cells": cells, "summary": s})
+                if prev is not None:
+                    emit({"material": material, "a": a, "from_cells": prev[0],
+                          "cells": cells, **change(prev[1], s)})
+                prev = (cells, s)
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "sim_version": simulator_version(), "host": host_signature(),
+            "flip_ratio": args.flip_ratio,
+            "command": "python bench/collapse_seeds.py " + " ".join(
+                sys.argv[1:] if argv is None else argv),
+            "lines": lines}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
