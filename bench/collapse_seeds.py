@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from json_lines import JsonLines
 
 from gran_common.threads import apply_thread_policy
 
@@ -99,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default="", help="write every line to this JSON file too")
     p.add_argument("--flip-ratio", type=float, default=None,
                    help="solver.flip_ratio of every run (default: the simulator's, 0.99)")
+    p.add_argument("--set", nargs="+", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="further SimConfig overrides of every run, e.g. scene.wall_friction=0.15")
     p.add_argument("--positions", default="",
                    help="save every run's final positions [n, 2] [m] to DIR/<case>.npz")
     p.add_argument("--merge", nargs="+", metavar="FILE",
@@ -118,15 +121,22 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--cells {args.cells}: distinct values in ascending order")
     apply_thread_policy(1)
     from gran_sim.validation import column_collapse, mu_i_runout
-    from gran_sim.version import host_signature, simulator_version
 
-    overrides = ({"solver": {"flip_ratio": args.flip_ratio}} if args.flip_ratio is not None
-                 else None)
-    lines: list[dict] = []
-
-    def emit(d: dict) -> None:
-        lines.append(d)
-        print(json.dumps(d), flush=True)
+    overrides: dict = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        try:
+            number = float(value)
+        except ValueError:
+            sep = ""
+        if not (sep and dot and section and name):
+            p.error(f"--set {item!r}: SECTION.FIELD=NUMBER (e.g. scene.wall_friction=0.15)")
+        overrides.setdefault(section, {})[name] = number
+    if args.flip_ratio is not None:
+        overrides.setdefault("solver", {})["flip_ratio"] = args.flip_ratio
+    out = JsonLines()
+    emit = out.emit
 
     for material in args.materials:
         for a in args.a:
@@ -136,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                 for seed in args.seeds:
                     t0 = time.time()
                     res = column_collapse(material, a, args.L0, cells, seed=seed,
-                                          overrides=overrides)
+                                          overrides=overrides or None)
                     rs.append(res.r)
                     wall = -(args.L0 * (1.0 + 1.3 * mu_i_runout(a)) + 4.0 * res.dx) / 2.0
                     x = res.positions[:, 0] - wall  # column_collapse's box, left wall
@@ -160,12 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                           "cells": cells, **change(prev[1], s)})
                 prev = (cells, s)
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "sim_version": simulator_version(), "host": host_signature(),
-            "flip_ratio": args.flip_ratio,
-            "command": "python bench/collapse_seeds.py " + " ".join(
-                sys.argv[1:] if argv is None else argv),
-            "lines": lines}, indent=1))
+        out.write(args.json, "collapse_seeds.py", argv, flip_ratio=args.flip_ratio,
+                    overrides=overrides)
     return 0
 
 

@@ -19,10 +19,10 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
+
+from json_lines import JsonLines
 
 from gran_common.threads import apply_thread_policy
 
@@ -43,13 +43,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--A {args.A}: amplitudes >= 0")
     apply_thread_policy(1)
     from gran_sim.validation import column_collapse
-    from gran_sim.version import host_signature, simulator_version
 
-    lines: list[dict] = []
-
-    def emit(d: dict) -> None:
-        lines.append(d)
-        print(json.dumps(d), flush=True)
+    out = JsonLines()
+    emit = out.emit
 
     for a in args.a:
         for A in args.A:
@@ -65,11 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                           "change_pct": 100.0 * (res.r - prev[1]) / prev[1]})
                 prev = (cells, res.r)
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "sim_version": simulator_version(), "host": host_signature(),
-            "command": "python bench/nonlocal_resolution.py " + " ".join(
-                sys.argv[1:] if argv is None else argv),
-            "lines": lines}, indent=1))
+        out.write(args.json, "nonlocal_resolution.py", argv)
     return 0
 
 

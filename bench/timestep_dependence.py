@@ -23,10 +23,10 @@ default's at cfl 0.4).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
+
+from json_lines import JsonLines
 
 from gran_common.threads import apply_thread_policy
 
@@ -68,13 +68,9 @@ def main(argv: list[str] | None = None) -> int:
                 "CFL limit refuses the substep)")
     apply_thread_policy(1)
     from gran_sim.validation import column_collapse
-    from gran_sim.version import host_signature, simulator_version
 
-    lines: list[dict] = []
-
-    def emit(d: dict) -> None:
-        lines.append(d)
-        print(json.dumps(d), flush=True)
+    out = JsonLines()
+    emit = out.emit
 
     for material in args.materials:
         for a in args.a:
@@ -98,11 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "flip_arg": flip, "cfl": cfl, "from_cfl": args.cfl[0],
                                   "change_pct": 100.0 * (res.r - r0) / r0})
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "sim_version": simulator_version(), "host": host_signature(),
-            "command": "python bench/timestep_dependence.py " + " ".join(
-                sys.argv[1:] if argv is None else argv),
-            "lines": lines}, indent=1))
+        out.write(args.json, "timestep_dependence.py", argv)
     return 0
 
 
