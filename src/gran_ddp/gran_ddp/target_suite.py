@@ -27,6 +27,9 @@ too briefly, naming the violation.
 defaults are tuned on the tuning set only. ``TUNING_REPLICATES`` (26) are the 13
 tuning motions again, each in two other widths and seeds (split "tuning", folder
 ``tuning_replicates``): with them a sweep sees how far A-D moves with the scene alone.
+``TUNING_OSCILLATIONS`` (5 oscillation tuning motions, with replicates 1 and 2 the 15
+``TUNING_OSCILLATION_SCENES``, split "oscillations" of :func:`suite_specs`) weight the tuning
+motions' families as the suite's (7 oscillations of 18 motions, the suite 5 of 16).
 The presets example1/example2 (:func:`gran_ddp.targets.preset_motion`) are written beside
 the suite.
 
