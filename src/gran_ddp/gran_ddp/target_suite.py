@@ -54,10 +54,10 @@ from gran_ddp.targets import PRESETS, Target, TargetError, episode_accels, prese
 __all__ = [
     "EVAL_SUITE",
     "FAMILIES",
-    "TUNING_REPLICATES",
     "SUITE_SPLITS",
     "TUNING_OSCILLATIONS",
     "TUNING_OSCILLATION_SCENES",
+    "TUNING_REPLICATES",
     "TUNING_REPLICATES_MORE",
     "TUNING_SET",
     "MotionSpec",
