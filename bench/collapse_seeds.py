@@ -120,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     if sorted(args.cells) != args.cells or len(set(args.cells)) != len(args.cells):
         p.error(f"--cells {args.cells}: distinct values in ascending order")
     apply_thread_policy(1)
-    from gran_sim.validation import column_collapse, mu_i_runout
+    from gran_sim.analysis import runout
+    from gran_sim.validation import column_collapse
 
     overrides: dict = {}
     for item in args.set:
@@ -148,12 +149,12 @@ def main(argv: list[str] | None = None) -> int:
                     res = column_collapse(material, a, args.L0, cells, seed=seed,
                                           overrides=overrides or None)
                     rs.append(res.r)
-                    wall = -(args.L0 * (1.0 + 1.3 * mu_i_runout(a)) + 4.0 * res.dx) / 2.0
-                    x = res.positions[:, 0] - wall  # column_collapse's box, left wall
+                    # the left wall, from r itself (r is the 99.5 % quantile's runout)
+                    wall = runout(res.positions, 0.0) - (1.0 + res.r) * args.L0
                     emit({"material": material, "a": a, "L0": args.L0, "cells": cells,
                           "seed": seed, "r": res.r, "h_ratio": res.h_ratio,
                           # the front at other mass quantiles (r uses 0.995)
-                          "r_q": {str(q): float(np.quantile(x, q)) / args.L0 - 1.0
+                          "r_q": {str(q): runout(res.positions, wall, q) / args.L0 - 1.0
                                   for q in QUANTILES},
                           "wall_s": round(time.time() - t0, 1)})
                     if args.positions:
