@@ -162,7 +162,11 @@ def main(argv: list[str] | None = None) -> int:
                         np.savez_compressed(
                             Path(args.positions) / f"{material}_a{a:g}_c{cells}_s{seed}.npz",
                             positions=res.positions, dx=res.dx, L0=args.L0, a=a)
-                if len(rs) < 2:  # one seed: no spread, no summary
+                if len(rs) < 2:  # one seed: no spread, no summary; the change of its r
+                    if prev is not None:
+                        emit({"material": material, "a": a, "from_cells": prev[0],
+                              "cells": cells, "change_pct": 100.0 * (rs[0] / prev[1] - 1.0)})
+                    prev = (cells, rs[0])
                     continue
                 s = summarize(rs)
                 emit({"material": material, "a": a, "cells": cells, "summary": s})
