@@ -22,7 +22,10 @@ against A target by target (better / worse, median difference with its interval,
 clear gain; gran_ddp.tuning_stats.run_differences): the same closed loops on two host kinds,
 or with two models (A and B may each be several sweeps joined by commas, merged as above).
 ``--targets PATTERN ...`` keeps only the runs whose target name matches one of the shell
-patterns (e.g. 'tune_osc*': a family's motions and their replicates).
+patterns (e.g. 'tune_osc*': a family's motions and their replicates); ``--widths W ...``
+only those whose target's box width [m] is one of W (read from the target files the
+sweeps list in their "targets"; to 1e-6 m), e.g. to see whether a model's gain depends on
+the box.
 """
 from __future__ import annotations
 
@@ -144,11 +147,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--targets", nargs="+", metavar="PATTERN",
                    help="with --between: only targets whose name matches one of these shell "
                         "patterns (e.g. 'tune_osc*')")
+    p.add_argument("--widths", nargs="+", type=float, metavar="W",
+                   help="with --between: only targets whose box width [m] is one of these "
+                        "(from the target files the sweeps list)")
     args = p.parse_args(argv)
-    if args.targets and not args.between:
-        p.error("--targets works with --between only")
+    if (args.targets or args.widths) and not args.between:
+        p.error("--targets and --widths work with --between only")
     if args.between:
-        return _between(args.between, args.baseline, args.targets)
+        return _between(args.between, args.baseline, args.targets, args.widths)
     if not args.out:
         p.error("--out is required with --sweeps")
     from gran_ddp.tuning import report, write_report
@@ -188,8 +194,40 @@ def select_targets(runs: list[dict], patterns: list[str] | None) -> list[dict]:
     return [r for r in runs if any(fnmatch.fnmatchcase(r["target"], q) for q in patterns)]
 
 
+def target_widths(sweeps: list[dict[str, Any]]) -> dict[str, float]:
+    """Box width [m] of every target the sweeps list in "targets" (target .npz paths or
+    presets), by target name; ValueError naming a file that cannot be read."""
+    from gran_ddp.targets import TargetError, load_target
+
+    widths: dict[str, float] = {}
+    for sweep in sweeps:
+        for spec in sweep.get("targets") or []:
+            try:
+                t = load_target(spec)
+            except TargetError as err:
+                raise ValueError(f"--widths needs the sweeps' target files: {err}") from None
+            widths[t.name] = t.box_width
+    return widths
+
+
+def select_widths(runs: list[dict], widths: list[float] | None,
+                  width_of: dict[str, float]) -> list[dict]:
+    """The runs whose target's box width is one of ``widths`` [m] to 1e-6 (all for None);
+    ValueError naming a run's target of unknown width."""
+    if not widths:
+        return runs
+    out = []
+    for r in runs:
+        if r["target"] not in width_of:
+            raise ValueError(f"--widths: the width of target {r['target']!r} is unknown (its "
+                             "sweep does not list its file in 'targets')")
+        if any(abs(width_of[r["target"]] - w) <= 1e-6 for w in widths):
+            out.append(r)
+    return out
+
+
 def _between(pair: list[str], baseline: list[str] | None,
-             targets: list[str] | None = None) -> int:
+             targets: list[str] | None = None, widths: list[float] | None = None) -> int:
     from gran_ddp.tuning_stats import run_differences
 
     try:
@@ -198,13 +236,17 @@ def _between(pair: list[str], baseline: list[str] | None,
             names = [n for n in side.split(",") if n]
             sweeps = [load_sweep(n) for n in names]
             runs, identity = merge(sweeps, names)
-            sides.append((select_targets(runs, targets), identity))
+            runs = select_targets(runs, targets)
+            if widths:
+                runs = select_widths(runs, widths, target_widths(sweeps))
+            sides.append((runs, identity))
         (ra, ia), (rb, ib) = sides
         rows = run_differences(ra, rb, parse_setting(baseline))
         if not rows:
             raise ValueError(f"{pair[0]} and {pair[1]} share no run"
                              + (f" of setting {' '.join(baseline)}" if baseline else "")
-                             + (f" of a target matching {targets}" if targets else ""))
+                             + (f" of a target matching {targets}" if targets else "")
+                             + (f" of a target of width {widths} m" if widths else ""))
     except ValueError as err:
         print(f"tuning_report: {err}", file=sys.stderr)
         return 2

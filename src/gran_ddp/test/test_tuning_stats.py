@@ -386,3 +386,34 @@ def test_between_by_motion_averages_each_motions_scenes(tmp_path, capsys):
     assert "share no run of a target matching ['zz*']" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # --targets needs --between
         main(["--sweeps", str(a), "--out", str(tmp_path / "o"), "--targets", "m1*"])
+
+
+def test_between_widths_keeps_the_targets_of_those_boxes(tmp_path, capsys):
+    """--widths reads each target's box width from the files the sweeps list: B is 1 mm
+    worse on the two 0.30 m targets and 1 mm better on the two 0.40 m ones, so the 0.30 m
+    runs alone are 0/2/0 better / worse / tied and the 0.40 m ones 2/0/0; a sweep that does
+    not list its targets' files is refused, naming the target."""
+    from gran_ddp.targets import Target
+    from gran_ddp.tuning_report_cli import main
+
+    names = ["t0", "t1", "t2", "t3"]
+    files = []
+    for name, width in zip(names, [0.30, 0.30, 0.40, 0.40]):
+        t = Target(name=name, positions=np.zeros((4, 2)), box_width=width)
+        files.append(str(t.save(tmp_path / f"{name}.npz")))
+    runs = _runs({0.03: [5.0] * 4}, names=names)
+    moved = [{**r, "A_D_mm": r["A_D_mm"] + d} for r, d in zip(runs, [1.0, 1.0, -1.0, -1.0])]
+    a = _write_sweep(tmp_path / "a", runs, model="models/m", targets=files)
+    b = _write_sweep(tmp_path / "b", moved, model="models/m", targets=files)
+    assert main(["--between", str(a), str(b), "--widths", "0.3"]) == 0
+    out = capsys.readouterr().out
+    assert "2 runs in both" in out and "B better / worse / tied 0/2/0" in out
+    assert main(["--between", str(a), str(b), "--widths", "0.40"]) == 0
+    assert "B better / worse / tied 2/0/0" in capsys.readouterr().out
+    assert main(["--between", str(a), str(b), "--widths", "0.35"]) == 2
+    assert "of a target of width [0.35] m" in capsys.readouterr().err
+    c = _write_sweep(tmp_path / "c", moved, model="models/m")  # lists no target files
+    assert main(["--between", str(a), str(c), "--widths", "0.3"]) == 2
+    assert "width of target 't0' is unknown" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # --widths needs --between
+        main(["--sweeps", str(a), "--out", str(tmp_path / "o"), "--widths", "0.3"])
