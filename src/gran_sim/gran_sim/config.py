@@ -78,8 +78,17 @@ class NGFMaterial:
 
     Defaults (which are whose, and why the changed ones were changed):
     - Haeri et al. 2022's sand (MPM-NGF `excav.py`): mu_s = 0.70, mu_2 = 0.9616,
-      I_0 = 0.278, A = 0.48, rho_s = 2583 kg/m^3, nu = 0.3, grain size d = 0.3 mm and
-      t0 = 1e-4 s. (d = 1 mm and t0 = 2.5e-4 s before: with the stiffer skeleton and the
+      I_0 = 0.278, rho_s = 2583 kg/m^3, nu = 0.3, grain size d = 0.3 mm and
+      t0 = 1e-4 s.
+    - Changed: the nonlocal amplitude A = 2.4 (Haeri and Kamrin & Koval's glass beads:
+      0.48). With 0.48 the cooperativity length A d = 0.14 mm lies below every grid cell
+      the project can afford, the model is local mu(I) there, its flow localises at the cell
+      and the column-collapse runout falls with the cell: -6.7 % on seed means from
+      L0/dx = 40 to 80 at a = 1 (A = 0 the same). With A d = 0.72 mm (2.4 d; the
+      cooperativity length A d / sqrt|mu - mu_s| of a zone near yield, ~3 mm = 10 d, is
+      the width of the shear bands of sands, 10-20 d) that step is -2.2 % and the bulk
+      front does not move (README physics table, bench/collapse_seeds.py --set ngf.A=...).
+      A = 1.2 was not enough (-4.7 %, the 90 % front -7 %). (d = 1 mm and t0 = 2.5e-4 s before: with the stiffer skeleton and the
       geostatic start Haeri's values give a column-collapse runout closer to the published
       band, measured in the README's physics table.)
     - Changed: E = 2e6 Pa (Haeri 1.5e7): softened so the dataset fits the time budget
@@ -92,8 +101,8 @@ class NGFMaterial:
     - The friction convention of NGF is mu(I)'s: mu = tau_bar / p (3D invariants), which
       in plane-strain flow (s_zz = in-plane mean) is tau / p in the plane, so the repose
       angle of an infinite slope in simple shear is arctan(mu_s) = 35 deg.
-    The cooperativity length A d = 0.14 mm is well below the 8.9 mm default cell, so the
-    nonlocal term only matters at fine resolution.
+    The cooperativity length A d = 0.72 mm is well below the 8.9 mm default cell, so the
+    nonlocal term matters most at the validation resolutions (L0/dx = 20-80).
     """
 
     E: float = 2.0e6            # Young's modulus of the (softened) skeleton [Pa]
@@ -104,7 +113,7 @@ class NGFMaterial:
     mu_s: float = 0.70          # static friction ratio (35.0 deg) [-]
     mu_2: float = 0.9616        # limiting friction ratio (43.9 deg) [-]
     I_0: float = 0.278          # inertial number scale [-]
-    A: float = 0.48             # nonlocal amplitude [-]
+    A: float = 2.4              # nonlocal amplitude [-] (Haeri 0.48; see the class doc)
     d: float = 3.0e-4           # grain diameter [m] (Haeri)
     t0: float = 1.0e-4          # fluidity relaxation time [s] (Haeri)
     g_min: float = 1.0e-6       # floor of the fluidity (keeps growth possible) [1/s]
