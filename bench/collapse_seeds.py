@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 from json_lines import JsonLines
+from overrides import parse_overrides
 
 from gran_common.threads import apply_thread_policy
 
@@ -123,17 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     from gran_sim.analysis import runout
     from gran_sim.validation import column_collapse
 
-    overrides: dict = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        section, dot, name = key.partition(".")
-        try:
-            number = float(value)
-        except ValueError:
-            sep = ""
-        if not (sep and dot and section and name):
-            p.error(f"--set {item!r}: SECTION.FIELD=NUMBER (e.g. scene.wall_friction=0.15)")
-        overrides.setdefault(section, {})[name] = number
+    overrides = parse_overrides(args.set, p.error)
     if args.flip_ratio is not None:
         overrides.setdefault("solver", {})["flip_ratio"] = args.flip_ratio
     out = JsonLines()

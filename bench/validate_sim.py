@@ -11,7 +11,7 @@ Runs (CPU, serial, one JSON line per case on stdout as it finishes, then a markd
 
 Usage: PYTHONPATH=src/gran_common:src/gran_sim python bench/validate_sim.py [--quick]
        [--json out.json] [--materials ngf,dp] [--cells 40] [--levels 20,40,80]
-       [--flip-ratio 0] [--svd exact]
+       [--flip-ratio 0] [--svd exact] [--set SECTION.FIELD=VALUE ...]
 (--quick: only the layer and the L0 = 0.10 m collapses; --flip-ratio / --svd:
 solver.flip_ratio / solver.svd of every case, default the simulator's). One process per
 material (--materials ngf, --materials dp) runs the two in parallel; bench/physics_table.py
@@ -21,6 +21,8 @@ merges their JSON files.
 import argparse
 import json
 import time
+
+from overrides import parse_overrides
 
 from gran_sim.config import SVDS, SimConfig
 from gran_sim.ti_backend import ensure_taichi
@@ -42,6 +44,8 @@ def main() -> None:
                          "0: pure APIC)")
     ap.add_argument("--svd", choices=SVDS, default=None,
                     help="solver.svd of every case (default: the simulator's)")
+    ap.add_argument("--set", nargs="+", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="further SimConfig overrides of every case, e.g. ngf.A=2.4")
     args = ap.parse_args()
     ensure_taichi("cpu")
     mats = args.materials.split(",")
@@ -50,10 +54,13 @@ def main() -> None:
         solver["flip_ratio"] = args.flip_ratio
     if args.svd is not None:
         solver["svd"] = args.svd
-    ov = {"solver": solver} if solver else {}
+    ov = parse_overrides(args.set, ap.error)
+    if solver:
+        ov.setdefault("solver", {}).update(solver)
     cfg = SimConfig.from_dict(ov)
     levels = [int(c) for c in args.levels.split(",") if c.strip()]
-    out: dict = {"sim_version": simulator_version(), "flip_ratio": cfg.solver.flip_ratio,
+    out: dict = {"sim_version": simulator_version(), "overrides": ov,
+                 "flip_ratio": cfg.solver.flip_ratio,
                  "svd": cfg.solver.svd, "cells": args.cells, "host": host_signature(),
                  "layer": [], "collapse": [],
                  "convergence": []}

@@ -19,6 +19,7 @@ physics table and bench/validate_sim.py).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,14 +123,18 @@ def deposit_slope(pos: np.ndarray, x_lo: float, x_hi: float, dx: float) -> float
 def column_collapse(material: str, a: float, L0: float, cells: int = 20,
                     overrides: dict[str, dict[str, Any]] | None = None,
                     rest_speed: float = 5e-3, t_max: float = 3.0,
-                    seed: int = 1, fit_slope: bool = True) -> CollapseResult:
+                    seed: int = 1, fit_slope: bool = True,
+                    on_frame: Callable[[int, Any, float], None] | None = None
+                    ) -> CollapseResult:
     """Collapse of a column (width L0 [m], height a L0) released stress-free at the left
     wall of a box wide enough for the mu(I) runout; dx = L0 / cells, 4 particles per cell.
 
     Runs until the max particle speed falls below rest_speed [m/s] (after >= 0.5 s) or
     t_max [s]. overrides: sections of SimConfig fields (e.g. {"ngf": {"d": 1e-3}}).
     fit_slope=False skips the deposit-slope fit (slope_deg = NaN), for deposits too flat to
-    fit (a frictionless floor).
+    fit (a frictionless floor). on_frame(k, frame, back_wall_x) is called after every frame
+    k = 1, 2, ... with the solver's `Frame` (box frame) and the left wall's x [m], e.g. to
+    record the collapse's history (bench/collapse_history.py).
     """
     dx = L0 / cells
     n = int(round(4.0 * a * L0 * L0 / dx ** 2))
@@ -146,6 +151,8 @@ def column_collapse(material: str, a: float, L0: float, cells: int = 20,
     while True:
         frame = sim.step(0.0)
         k += 1
+        if on_frame is not None:
+            on_frame(k, frame, -width / 2)
         vmax = float(np.abs(frame.velocities).max())
         if (k >= 0.5 * fps and vmax < rest_speed) or k >= t_max * fps:
             break
