@@ -159,8 +159,9 @@ SEEDS = (1, 2, 3, 4, 5)
 SEED_MEAN_CONVERGENCE = [
     ("ngf", 2.0, 20),  # 3.117 -> 2.987, -4.19 % +- 0.46 (one seed on 24 Dec: -5.2 %)
     pytest.param("ngf", 1.0, 40, marks=pytest.mark.xfail(strict=True, reason=(
-        "seed means 1.458 -> 1.361 (-6.7 % +- 0.9) from L0/40 to L0/80, not seed noise; "
-        "not the nonlocal term (A = 0 the same) nor the substep; cause open"))),
+        "seed means 1.458 -> 1.361 (-6.7 % +- 0.9) from L0/40 to L0/80, not seed noise: "
+        "A d = 0.14 mm is below every cell, so the flow localises at the cell "
+        "(test_resolved_cooperativity_length_converges: with A = 2.4 -2.2 %)"))),
 ]
 
 
@@ -175,6 +176,30 @@ def test_column_collapse_convergence_of_seed_means(material, a, cells):
     assert abs(change) <= 0.05, (
         f"{material} a={a}: mean r over seeds {SEEDS}: L0/{cells} {means[0]:.3f}, "
         f"L0/{2 * cells} {means[1]:.3f}, change {change:+.1%}")
+
+
+@pytest.mark.slow
+def test_resolved_cooperativity_length_converges():
+    """Why NGF's a = 1 runout falls from L0/dx = 40 to 80 with Haeri's A = 0.48: its
+    cooperativity length A d = 0.14 mm is below every cell, so the model is local mu(I)
+    there and the flow localises at the cell (the local model, A = 0, falls the same way).
+    With A = 2.4 (A d = 0.72 mm) the nonlocal term spreads the flow over a length the grid
+    resolves and the same step converges: seed 1 1.507 -> 1.469 (-2.6 %; seed means over
+    5 / 3 seeds 1.505 -> 1.473, -2.2 % +- 0.3), the 90 % mass front 0.466 -> 0.468, against
+    0.424 -> 0.405 with A = 0.48 (bench/collapse_seeds.py --set ngf.A=2.4, 25 Dec, AVX-512
+    AMD EPYC). About 6 min."""
+    from gran_sim.analysis import runout
+
+    A = {"ngf": {"A": 2.4}}
+    res = [column_collapse("ngf", 1.0, 0.10, c, overrides=A) for c in (40, 80)]
+    r40, r80 = (x.r for x in res)
+    # the 90 % mass front as a runout, (x_0.9 - x_wall - L0) / L0 (r is the 99.5 % one's)
+    f40, f80 = ((runout(x.positions, 0.0, 0.9) - runout(x.positions, 0.0)) / 0.10 + x.r
+                for x in res)
+    msg = (f"A = 2.4: r(L0/40) = {r40:.3f}, r(L0/80) = {r80:.3f} ({r80 / r40 - 1:+.1%}); "
+           f"90 % front {f40:.3f} -> {f80:.3f} ({f80 / f40 - 1:+.1%})")
+    assert abs(r80 / r40 - 1.0) <= 0.05, msg
+    assert abs(f80 / f40 - 1.0) <= 0.03, msg
 
 
 @pytest.mark.slow
