@@ -158,10 +158,10 @@ def test_column_collapse_convergence(material, a, cells):
 SEEDS = (1, 2, 3, 4, 5)
 SEED_MEAN_CONVERGENCE = [
     ("ngf", 2.0, 20),  # 3.117 -> 2.987, -4.19 % +- 0.46 (one seed on 24 Dec: -5.2 %)
-    pytest.param("ngf", 1.0, 40, marks=pytest.mark.xfail(strict=True, reason=(
-        "seed means 1.458 -> 1.361 (-6.7 % +- 0.9) from L0/40 to L0/80, not seed noise: "
-        "A d = 0.14 mm is below every cell, so the flow localises at the cell "
-        "(test_resolved_cooperativity_length_converges: with A = 2.4 -2.2 %)"))),
+    # with A = 2.4 (the default since gran_sim-01e42c069a68): 1.505 -> 1.473 (-2.16 % +- 0.29,
+    # 5 / 2 seeds); with Haeri's A = 0.48 1.458 -> 1.361 (-6.7 % +- 0.9), the unresolved
+    # cooperativity length (test_resolved_cooperativity_length_converges)
+    ("ngf", 1.0, 40),
 ]
 
 
