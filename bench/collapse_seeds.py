@@ -15,9 +15,10 @@ Usage::
         [--json bench/results/collapse_seeds.json]
     python bench/collapse_seeds.py --merge A.json B.json   # changes across runs' files
 
---merge reads the summaries of earlier runs' JSON files (e.g. one run per resolution, run
-in parallel) and prints the change of the means per halving for every (material, a) they
-share, without simulating.
+--merge reads the runs of earlier JSON files (e.g. one file per resolution or per group of
+seeds, run in parallel), pools each case's seeds across them and prints the change of the
+means per halving for every (material, a, L0), without simulating; files of other overrides
+are refused.
 """
 from __future__ import annotations
 
@@ -56,36 +57,50 @@ def change(a: dict, b: dict) -> dict:
 
 def merge(paths: list[str]) -> list[dict]:
     """Changes of the mean runout between consecutive resolutions of every (material, a, L0)
-    in the summaries of ``paths`` (collapse_seeds JSON files); refuses a case whose summary
-    two files both hold, naming it."""
-    cases: dict[tuple, dict[int, dict]] = {}
-    fronts: dict[tuple, dict[str, list[float]]] = {}  # (case, cells) -> quantile -> runs
+    over the runs of ``paths`` (collapse_seeds JSON files): the runs of one case and
+    resolution are pooled across files (e.g. seeds 1-3 in one, 4-5 in another), their mean
+    and standard error taken anew. ValueError naming the file: a (case, L0/dx, seed) run in
+    two files, or files whose overrides / flip_ratio differ (other physics)."""
+    runs: dict[tuple, dict[int, dict]] = {}  # (material, a, L0, cells) -> seed -> run line
+    setting = None
     for path in paths:
         data = json.loads(Path(path).read_text())
+        this = (data.get("overrides") or {}, data.get("flip_ratio"))
+        if setting is None:
+            setting = (path, this)
+        elif this != setting[1]:
+            raise ValueError(f"{path}: overrides / flip_ratio {this} differ from {setting[0]}'s "
+                             f"{setting[1]}: these runs are not the same physics")
         for line in data["lines"]:
-            key = (line.get("material"), line.get("a"), line.get("L0", 0.10))
-            if "r_q" in line:
-                for q, v in line["r_q"].items():
-                    fronts.setdefault((*key, line["cells"]), {}).setdefault(q, []).append(v)
-            if "summary" not in line:
+            if "seed" not in line or "r" not in line:
                 continue
-            if line["cells"] in cases.setdefault(key, {}):
-                raise ValueError(f"{path}: {key} at L0/dx = {line['cells']} is in two files")
-            cases[key][line["cells"]] = line["summary"]
+            key = (line["material"], line["a"], line.get("L0", 0.10), line["cells"])
+            if line["seed"] in runs.setdefault(key, {}):
+                raise ValueError(f"{path}: {key[:3]} at L0/dx = {key[3]}, seed {line['seed']} "
+                                 "is in two files")
+            runs[key][line["seed"]] = line
+    by_case: dict[tuple, dict[int, list[dict]]] = {}
+    for (material, a, L0, cells), seeds in runs.items():
+        by_case.setdefault((material, a, L0), {})[cells] = list(seeds.values())
     out = []
-    for (material, a, L0), by_cells in sorted(cases.items()):
-        cells = sorted(by_cells)
+    for (material, a, L0), by_cells in sorted(by_case.items()):
+        cells = sorted(c for c, rs in by_cells.items() if len(rs) >= 2)
         for c1, c2 in zip(cells, cells[1:]):
+            s1 = summarize([r["r"] for r in by_cells[c1]])
+            s2 = summarize([r["r"] for r in by_cells[c2]])
             row = {"material": material, "a": a, "L0": L0, "from_cells": c1, "cells": c2,
-                   "mean_from": by_cells[c1]["mean"], "mean": by_cells[c2]["mean"],
-                   **change(by_cells[c1], by_cells[c2])}
-            f1, f2 = fronts.get((material, a, L0, c1)), fronts.get((material, a, L0, c2))
-            if f1 and f2:  # the front at each mass quantile: seed means and their change
-                row["quantiles"] = {
-                    q: {"mean_from": statistics.fmean(f1[q]), "mean": statistics.fmean(f2[q]),
-                        "change_pct": 100.0 * (statistics.fmean(f2[q])
-                                               / statistics.fmean(f1[q]) - 1.0)}
-                    for q in sorted(set(f1) & set(f2))}
+                   "seeds_from": sorted(r["seed"] for r in by_cells[c1]),
+                   "seeds": sorted(r["seed"] for r in by_cells[c2]),
+                   "mean_from": s1["mean"], "mean": s2["mean"], **change(s1, s2)}
+            qs = sorted(set.intersection(*(set(r.get("r_q", {})) for r in
+                                           by_cells[c1] + by_cells[c2])))
+            if qs:  # the front at each mass quantile: seed means and their change
+                row["quantiles"] = {}
+                for q in qs:
+                    m1 = statistics.fmean(r["r_q"][q] for r in by_cells[c1])
+                    m2 = statistics.fmean(r["r_q"][q] for r in by_cells[c2])
+                    row["quantiles"][q] = {"mean_from": m1, "mean": m2,
+                                           "change_pct": 100.0 * (m2 / m1 - 1.0)}
             out.append(row)
     return out
 
