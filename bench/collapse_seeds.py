@@ -59,8 +59,9 @@ def merge(paths: list[str]) -> list[dict]:
     """Changes of the mean runout between consecutive resolutions of every (material, a, L0)
     over the runs of ``paths`` (collapse_seeds JSON files): the runs of one case and
     resolution are pooled across files (e.g. seeds 1-3 in one, 4-5 in another), their mean
-    and standard error taken anew. ValueError naming the file: a (case, L0/dx, seed) run in
-    two files, or files whose overrides / flip_ratio differ (other physics)."""
+    and standard error taken anew; a run two files hold with the same result counts once.
+    ValueError naming the file: a (case, L0/dx, seed) run in two files with different
+    results, or files whose overrides / flip_ratio differ (other physics)."""
     runs: dict[tuple, dict[int, dict]] = {}  # (material, a, L0, cells) -> seed -> run line
     setting = None
     for path in paths:
@@ -75,9 +76,13 @@ def merge(paths: list[str]) -> list[dict]:
             if "seed" not in line or "r" not in line:
                 continue
             key = (line["material"], line["a"], line.get("L0", 0.10), line["cells"])
-            if line["seed"] in runs.setdefault(key, {}):
+            seen = runs.setdefault(key, {}).get(line["seed"])
+            if seen is not None:
+                # the same run twice (the simulator is deterministic): it counts once
+                if seen["r"] == line["r"] and seen.get("r_q") == line.get("r_q"):
+                    continue
                 raise ValueError(f"{path}: {key[:3]} at L0/dx = {key[3]}, seed {line['seed']} "
-                                 "is in two files")
+                                 "is in two files with different results")
             runs[key][line["seed"]] = line
     by_case: dict[tuple, dict[int, list[dict]]] = {}
     for (material, a, L0, cells), seeds in runs.items():

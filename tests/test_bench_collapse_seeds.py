@@ -49,11 +49,14 @@ def test_merge_pools_seeds_across_files(tmp_path):
     assert row["quantiles"]["0.9"]["change_pct"] == pytest.approx(row["change_pct"])
 
 
-def test_merge_refuses_a_seed_twice_and_other_physics(tmp_path):
+def test_merge_counts_a_repeated_run_once_and_refuses_other_results(tmp_path):
     mod = _module()
     a = _file(tmp_path / "a.json", [(40, 1, 1.0), (40, 2, 1.1)])
-    again = _file(tmp_path / "again.json", [(40, 2, 1.1), (80, 1, 1.0)])
-    with pytest.raises(ValueError, match="seed 2 is in two files"):
+    same = _file(tmp_path / "same.json", [(40, 2, 1.1), (80, 1, 1.0), (80, 2, 1.2)])
+    (row,) = mod.merge([a, same])  # seed 2 at L0/dx = 40 twice, the same run: counted once
+    assert row["seeds_from"] == [1, 2] and row["mean_from"] == pytest.approx(1.05)
+    again = _file(tmp_path / "again.json", [(40, 2, 1.3), (80, 1, 1.0)])
+    with pytest.raises(ValueError, match="seed 2 is in two files with different results"):
         mod.merge([a, again])
     other = _file(tmp_path / "other.json", [(80, 1, 1.0), (80, 2, 1.0)],
                   overrides={"ngf": {"A": 2.4}})
