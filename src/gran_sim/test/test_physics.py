@@ -161,7 +161,7 @@ SEED_MEAN_CONVERGENCE = [
     pytest.param("ngf", 1.0, 40, marks=pytest.mark.xfail(strict=True, reason=(
         "seed means 1.458 -> 1.361 (-6.7 % +- 0.9) from L0/40 to L0/80, not seed noise: "
         "A d = 0.14 mm is below every cell, so the flow localises at the cell "
-        "(test_resolved_cooperativity_length_converges: with A = 2.4 -2.2 %)"))),
+        "(test_resolved_cooperativity_length_converges: with A = 2.4 -2.3 %)"))),
 ]
 
 
@@ -185,7 +185,7 @@ def test_resolved_cooperativity_length_converges():
     there and the flow localises at the cell (the local model, A = 0, falls the same way).
     With A = 2.4 (A d = 0.72 mm) the nonlocal term spreads the flow over a length the grid
     resolves and the same step converges: seed 1 1.507 -> 1.469 (-2.6 %; seed means over
-    5 / 3 seeds 1.505 -> 1.473, -2.2 % +- 0.3), the 90 % mass front 0.466 -> 0.468, against
+    5 seeds 1.505 -> 1.470, -2.3 % +- 0.3), the 90 % mass front 0.466 -> 0.468, against
     0.424 -> 0.405 with A = 0.48 (bench/collapse_seeds.py --set ngf.A=2.4, 25 Dec, AVX-512
     AMD EPYC). About 6 min."""
     from gran_sim.analysis import runout
