@@ -86,7 +86,7 @@ class NGFMaterial:
       and the column-collapse runout falls with the cell: -6.7 % on seed means from
       L0/dx = 40 to 80 at a = 1 (A = 0 the same). With A d = 0.72 mm (2.4 d; the
       cooperativity length A d / sqrt|mu - mu_s| of a zone near yield, ~3 mm = 10 d, is
-      the width of the shear bands of sands, 10-20 d) that step is -2.2 % and the bulk
+      the width of the shear bands of sands, 10-20 d) that step is -2.3 % on 5 seeds and the bulk
       front does not move (README physics table, bench/collapse_seeds.py --set ngf.A=...).
       A = 1.2 was not enough (-4.7 %, the 90 % front -7 %). (d = 1 mm and t0 = 2.5e-4 s before: with the stiffer skeleton and the
       geostatic start Haeri's values give a column-collapse runout closer to the published

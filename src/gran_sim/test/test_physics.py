@@ -158,8 +158,8 @@ def test_column_collapse_convergence(material, a, cells):
 SEEDS = (1, 2, 3, 4, 5)
 SEED_MEAN_CONVERGENCE = [
     ("ngf", 2.0, 20),  # 3.117 -> 2.987, -4.19 % +- 0.46 (one seed on 24 Dec: -5.2 %)
-    # with A = 2.4 (the default since gran_sim-01e42c069a68): 1.505 -> 1.473 (-2.16 % +- 0.29,
-    # 5 / 2 seeds); with Haeri's A = 0.48 1.458 -> 1.361 (-6.7 % +- 0.9), the unresolved
+    # with A = 2.4 (the default since gran_sim-01e42c069a68): 1.505 -> 1.470 (-2.30 % +- 0.30,
+    # 5 seeds each); with Haeri's A = 0.48 1.458 -> 1.361 (-6.7 % +- 0.9), the unresolved
     # cooperativity length (test_resolved_cooperativity_length_converges)
     ("ngf", 1.0, 40),
 ]
@@ -185,7 +185,7 @@ def test_resolved_cooperativity_length_converges():
     there and the flow localises at the cell (the local model, A = 0, falls the same way).
     With A = 2.4 (A d = 0.72 mm) the nonlocal term spreads the flow over a length the grid
     resolves and the same step converges: seed 1 1.507 -> 1.469 (-2.6 %; seed means over
-    5 / 3 seeds 1.505 -> 1.473, -2.2 % +- 0.3), the 90 % mass front 0.466 -> 0.468, against
+    5 seeds 1.505 -> 1.470, -2.3 % +- 0.3), the 90 % mass front 0.466 -> 0.468, against
     0.424 -> 0.405 with A = 0.48 (bench/collapse_seeds.py --set ngf.A=2.4, 25 Dec, AVX-512
     AMD EPYC). About 6 min."""
     from gran_sim.analysis import runout
