@@ -79,18 +79,18 @@ class NGFMaterial:
     Defaults (which are whose, and why the changed ones were changed):
     - Haeri et al. 2022's sand (MPM-NGF `excav.py`): mu_s = 0.70, mu_2 = 0.9616,
       I_0 = 0.278, rho_s = 2583 kg/m^3, nu = 0.3, grain size d = 0.3 mm and
-      t0 = 1e-4 s.
+      t0 = 1e-4 s. (d = 1 mm and t0 = 2.5e-4 s before: with the stiffer skeleton and the
+      geostatic start Haeri's values give a column-collapse runout closer to the published
+      band, measured in the README's physics table.)
     - Changed: the nonlocal amplitude A = 2.4 (Haeri and Kamrin & Koval's glass beads:
       0.48). With 0.48 the cooperativity length A d = 0.14 mm lies below every grid cell
       the project can afford, the model is local mu(I) there, its flow localises at the cell
       and the column-collapse runout falls with the cell: -6.7 % on seed means from
       L0/dx = 40 to 80 at a = 1 (A = 0 the same). With A d = 0.72 mm (2.4 d; the
       cooperativity length A d / sqrt|mu - mu_s| of a zone near yield, ~3 mm = 10 d, is
-      the width of the shear bands of sands, 10-20 d) that step is -2.3 % on 5 seeds and the bulk
-      front does not move (README physics table, bench/collapse_seeds.py --set ngf.A=...).
-      A = 1.2 was not enough (-4.7 %, the 90 % front -7 %). (d = 1 mm and t0 = 2.5e-4 s before: with the stiffer skeleton and the
-      geostatic start Haeri's values give a column-collapse runout closer to the published
-      band, measured in the README's physics table.)
+      the width of the shear bands of sands, 10-20 d) that step is -2.3 % on 5 seeds and
+      the bulk front does not move (README physics table, bench/collapse_seeds.py --set
+      ngf.A=...). A = 1.2 was not enough (-4.7 %, the 90 % front -7 %).
     - Changed: E = 2e6 Pa (Haeri 1.5e7): softened so the dataset fits the time budget
       (module docstring). Packing 0.62 / critical 0.60 (Haeri 0.67 / 0.67): with the
       initial density equal to the critical one any elastic dilation of the resting block
