@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from json_lines import JsonLines
-from overrides import parse_overrides
+from sim_overrides import parse_overrides
 
 from gran_common.threads import apply_thread_policy
 

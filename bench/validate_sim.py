@@ -22,7 +22,7 @@ import argparse
 import json
 import time
 
-from overrides import parse_overrides
+from sim_overrides import parse_overrides
 
 from gran_sim.config import SVDS, SimConfig
 from gran_sim.ti_backend import ensure_taichi
