@@ -119,7 +119,9 @@ def table(doc: dict, before: dict | None = None, label: str = "before") -> str:
     def both(fn, *args) -> str:
         now = fn(doc, *args)
         then = None if before is None else fn(before, *args)
-        return now if then in (None, "-") else f"{now} [{label}: {then}]"
+        # a check --before does not hold ("-", "- / -", ...) gets no brackets
+        missing = then is None or set(then.replace("/", " ").split()) == {"-"}
+        return now if missing else f"{now} [{label}: {then}]"
 
     cells = sorted({int(r.get("cells", 20)) for r in doc.get("collapse", [])})
     at = f", L0/dx = {'/'.join(map(str, cells))}" if cells else ""

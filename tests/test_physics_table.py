@@ -24,34 +24,50 @@ def _load(mod, *names):
 
 
 def test_readme_physics_table_matches_the_committed_results():
-    """The default's table: the exact SVD at L0/dx = 20, ti.svd (the simulator before) in
+    """The default's table at L0/dx = 20, NGF with A = 0.48 (the default before) in
     brackets."""
     mod = _module()
     doc = _load(mod, "validate_sim_exact20_ngf.json", "validate_sim_exact20_dp.json")
-    before = _load(mod, "validate_sim.json")
-    table = mod.table(doc, before, "ti.svd")
+    before = _load(mod, "validate_sim_exact20_ngf_A048.json")
+    table = mod.table(doc, before, "A = 0.48")
     assert table in (ROOT / "README.md").read_text(), (
         "README physics table differs from `python bench/physics_table.py --json "
         "bench/results/validate_sim_exact20_ngf.json --json bench/results/validate_sim_exact20"
-        "_dp.json --before bench/results/validate_sim.json --label-before ti.svd`")
-    assert doc["svd"] == "exact" and before.get("svd", "taichi") == "taichi"
+        "_dp.json --before bench/results/validate_sim_exact20_ngf_A048.json --label-before "
+        "'A = 0.48'`")
+    assert doc["svd"] == before["svd"] == "exact"
     assert doc["flip_ratio"] == before["flip_ratio"] == 0.99
     assert {r["cells"] for r in doc["collapse"]} == {20}
+    assert {r["material"] for r in before["collapse"]} == {"ngf"}
 
 
 def test_readme_40_cell_table_matches_the_committed_results():
     mod = _module()
     doc = _load(mod, "validate_sim_exact_ngf.json", "validate_sim_exact_dp.json")
-    before = _load(mod, "validate_sim_exact20_ngf.json", "validate_sim_exact20_dp.json")
-    table = mod.table(doc, before, "L0/dx = 20")
+    before = _load(mod, "validate_sim_exact_ngf_A048.json")
+    table = mod.table(doc, before, "A = 0.48")
     assert table in (ROOT / "README.md").read_text(), (
         "README L0/dx = 40 physics table differs from `python bench/physics_table.py --json "
         "bench/results/validate_sim_exact_ngf.json --json bench/results/validate_sim_exact_dp"
-        ".json --before bench/results/validate_sim_exact20_ngf.json --before "
-        "bench/results/validate_sim_exact20_dp.json --label-before 'L0/dx = 20'`")
-    assert doc["svd"] == "exact" and before["svd"] == "exact"
+        ".json --before bench/results/validate_sim_exact_ngf_A048.json --label-before "
+        "'A = 0.48'`")
+    assert doc["svd"] == before["svd"] == "exact"
     assert {r["cells"] for r in doc["collapse"]} == {40}
-    assert {r["cells"] for r in before["collapse"]} == {20}
+    assert {r["cells"] for r in before["collapse"]} == {40}
+
+
+def test_default_results_are_of_the_default_nonlocal_amplitude():
+    """The files the tables call the default's hold NGF runs with the default A (run on the
+    default, or with --set ngf.A equal to it), the bracketed ones A = 0.48."""
+    from gran_sim.config import NGFMaterial
+    res = ROOT / "bench" / "results"
+    for name in ("validate_sim_exact20_ngf.json", "validate_sim_exact_ngf.json"):
+        doc = json.loads((res / name).read_text())
+        A = doc.get("overrides", {}).get("ngf", {}).get("A", NGFMaterial().A)
+        assert A == NGFMaterial().A, f"{name}: A = {A}, default {NGFMaterial().A}"
+    for name in ("validate_sim_exact20_ngf_A048.json", "validate_sim_exact_ngf_A048.json"):
+        doc = json.loads((res / name).read_text())
+        assert "ngf" not in doc.get("overrides", {}), f"{name}: {doc.get('overrides')}"
 
 
 def test_out_of_band_values_are_bold():

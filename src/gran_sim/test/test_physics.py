@@ -78,17 +78,17 @@ def test_column_collapse_band(material, a):
     _check_collapse(material, a, 0.10)
 
 
-# Cases outside the bands on this simulator at L0/dx = 20 (default: the exact 2x2 SVD,
-# solver.svd = "exact", and the FLIP blend 0.99; `bench/validate_sim.py --svd exact --cells 20
-# --levels '' --materials M --json bench/results/validate_sim_exact20_M.json`, 24 Dec): strict
+# Cases outside the bands on this simulator at L0/dx = 20 (default: NGF A = 2.4, the exact
+# 2x2 SVD and the FLIP blend 0.99; `bench/validate_sim.py --cells 20 --levels '' --materials M
+# --json bench/results/validate_sim_exact20_M.json`, gran_sim-01e42c069a68, 25 Dec): strict
 # xfail, so a fix turns them into failures until the entry is removed. DP a = 4 at
-# L0 = 0.10 m is inside by a hair (H_inf/H0 19.96 % below a^-0.6). With ti.svd (the
-# simulator before, solver.svd = "taichi") 4 cases were out (bench/results/validate_sim.json):
-# NGF a = 0.5 (r = 0.53 / 0.54) and DP a = 4 (H_inf/H0 20.7 / 22.0 % low); with pure APIC
-# 8 (bench/results/validate_sim_apic.json).
+# L0 = 0.10 m is inside by a hair (H_inf/H0 19.96 % below a^-0.6). With A = 0.48 the same
+# 3 were out (bench/results/validate_sim_exact20_ngf_A048.json: NGF a = 0.5 r = 0.527 /
+# 0.544); with ti.svd 4 (bench/results/validate_sim.json), with pure APIC 8
+# (bench/results/validate_sim_apic.json).
 KNOWN_OUT = {
-    ("ngf", 0.5, 0.06): "r = 0.527 below Lube's 0.60",
-    ("ngf", 0.5, 0.10): "r = 0.544 below Lube's 0.60",
+    ("ngf", 0.5, 0.06): "r = 0.530 below Lube's 0.60",
+    ("ngf", 0.5, 0.10): "r = 0.547 below Lube's 0.60",
     ("dp", 4.0, 0.06): "H_inf/H0 = 0.346, 20.6 % below a^-0.6 = 0.435",
 }
 SWEEP = [pytest.param(m, a, L0, marks=pytest.mark.xfail(strict=True, reason=KNOWN_OUT[m, a, L0]))
@@ -104,14 +104,12 @@ def test_column_collapse_sweep(material, a, L0):
 
 
 # The same sweep at L0/dx = 40, where the runout of both materials changes by <= 5 % to
-# L0/dx = 80 except NGF a = 1 (test_column_collapse_convergence)
-# (`bench/validate_sim.py --svd exact --cells 40 --materials M --json
-# bench/results/validate_sim_exact_M.json`, 24 Dec). Out: NGF runs out 2-2.5 % short of
-# Lube's line at a = 0.5 (L0 = 0.06 m) and a = 2; every DP case is inside.
+# L0/dx = 80 (test_column_collapse_convergence) (`bench/validate_sim.py --materials M --json
+# bench/results/validate_sim_exact_M.json`: NGF with A = 2.4, 25 Dec; DP, which does not use
+# A, 24 Dec). Out: NGF a = 0.5 at L0 = 0.06 m, by 0.07 %; every DP case is inside. With
+# A = 0.48 NGF a = 2 was out too (r = 2.966 / 2.956, validate_sim_exact_ngf_A048.json).
 KNOWN_OUT_40 = {
-    ("ngf", 0.5, 0.06): "r = 0.587 below Lube's 0.60",
-    ("ngf", 2.0, 0.06): "r = 2.966 below Lube's 3.016",
-    ("ngf", 2.0, 0.10): "r = 2.956 below Lube's 3.016",
+    ("ngf", 0.5, 0.06): "r = 0.5996 below Lube's 0.600",
 }
 SWEEP_40 = [pytest.param(m, a, L0, marks=pytest.mark.xfail(
     strict=True, reason=KNOWN_OUT_40[m, a, L0])) if (m, a, L0) in KNOWN_OUT_40
@@ -124,13 +122,11 @@ def test_column_collapse_sweep_40_cells(material, a, L0):
     _check_collapse(material, a, L0, 40)
 
 
-# L0 = 0.10 m, per halving (bench/results/validate_sim_exact_M.json, 24 Dec). With ti.svd
-# (the simulator before) NGF a = 2 sat at the 5 % line from L0/20 to L0/40, on one side or
-# the other by the host's rounding (-5.5 % on an AMD EPYC, -3.4 % on the hosts of 15 Dec).
-KNOWN_UNCONVERGED = {
-    ("ngf", 1.0, 40): "r 1.447 -> 1.340 (-7.4 %) from L0/40 to L0/80",
-    ("ngf", 2.0, 20): "r 3.119 -> 2.956 (-5.2 %) from L0/20 to L0/40",
-}
+# L0 = 0.10 m, per halving (bench/results/validate_sim_exact_M.json). With A = 0.48 NGF
+# a = 1 fell by 7.4 % from L0/40 to L0/80 and a = 2 by 5.2 % from L0/20 to L0/40
+# (validate_sim_exact_ngf_A048.json); with ti.svd NGF a = 2 sat at the 5 % line from L0/20
+# to L0/40, on one side or the other by the host's rounding.
+KNOWN_UNCONVERGED: dict[tuple[str, float, int], str] = {}
 CONVERGENCE = [pytest.param(m, a, c, marks=pytest.mark.xfail(
     strict=True, reason=KNOWN_UNCONVERGED[m, a, c]))
     if (m, a, c) in KNOWN_UNCONVERGED else (m, a, c)
@@ -140,10 +136,10 @@ CONVERGENCE = [pytest.param(m, a, c, marks=pytest.mark.xfail(
 @pytest.mark.slow
 @pytest.mark.parametrize("material,a,cells", CONVERGENCE)
 def test_column_collapse_convergence(material, a, cells):
-    """The runout changes by <= 5 % from L0/dx = cells to 2 cells (measured, 24 Dec:
-    a = 1: NGF 1.445 -> 1.447 -> 1.340, DP 2.039 -> 2.089 -> 2.033; a = 2: NGF 3.119 ->
-    2.956 -> 2.941, DP 4.337 -> 4.244 -> 4.188 at L0/dx = 20 / 40 / 80; L0/80 takes 4-15 min
-    a case here)."""
+    """The runout changes by <= 5 % from L0/dx = cells to 2 cells (measured: a = 1: NGF
+    1.456 -> 1.507 -> 1.469 (25 Dec), DP 2.039 -> 2.089 -> 2.033 (24 Dec); a = 2: NGF
+    3.184 -> 3.059 -> 3.061, DP 4.337 -> 4.244 -> 4.188 at L0/dx = 20 / 40 / 80; L0/80 takes
+    4-15 min a case here)."""
     r1 = column_collapse(material, a, 0.10, cells).r
     r2 = column_collapse(material, a, 0.10, 2 * cells).r
     assert abs(r2 / r1 - 1.0) <= 0.05, (
@@ -157,7 +153,8 @@ def test_column_collapse_convergence(material, a, cells):
 # 0.9 % at 20 / 40 (a = 2): a single pair of runs can differ by a few per cent by the seed.
 SEEDS = (1, 2, 3, 4, 5)
 SEED_MEAN_CONVERGENCE = [
-    ("ngf", 2.0, 20),  # 3.117 -> 2.987, -4.19 % +- 0.46 (one seed on 24 Dec: -5.2 %)
+    # A = 2.4: 3.190 -> 3.058, -4.14 % +- 0.34 (A = 0.48: 3.117 -> 2.987, -4.19 % +- 0.46)
+    ("ngf", 2.0, 20),
     # with A = 2.4 (the default since gran_sim-01e42c069a68): 1.505 -> 1.470 (-2.30 % +- 0.30,
     # 5 seeds each); with Haeri's A = 0.48 1.458 -> 1.361 (-6.7 % +- 0.9), the unresolved
     # cooperativity length (test_resolved_cooperativity_length_converges)
