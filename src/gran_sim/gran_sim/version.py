@@ -27,7 +27,10 @@ COMPATIBLE_VERSIONS: dict[str, str] = {
     # of the models before the FLIP blend; the blend changes every simulation: not listed.
     # gran_sim-470bb3655d6c and gran_sim-5f1b16b370f9, the FLIP blend with ti.svd by
     # default, made the data of the model before the exact SVD; the exact SVD changes every
-    # simulation: not listed. Their simulations are solver.svd = "taichi" here.)
+    # simulation: not listed. Their simulations are solver.svd = "taichi" here.
+    # gran_sim-1156e80d8924, NGF with A = 0.48 by default, made the data of the models before
+    # A = 2.4; A changes every NGF simulation: not listed. Its simulations are --set ngf.A=0.48
+    # here.)
 }
 
 
