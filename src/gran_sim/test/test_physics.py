@@ -138,6 +138,7 @@ CONVERGENCE = [pytest.param(m, a, c, marks=pytest.mark.xfail(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # L0/80 alone takes up to 15 min a case (pyproject's 900 s)
 @pytest.mark.parametrize("material,a,cells", CONVERGENCE)
 def test_column_collapse_convergence(material, a, cells):
     """The runout changes by <= 5 % from L0/dx = cells to 2 cells (measured, 24 Dec:
@@ -166,6 +167,7 @@ SEED_MEAN_CONVERGENCE = [
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(7200)  # 10 collapses, 15-45 min a case
 @pytest.mark.parametrize("material,a,cells", SEED_MEAN_CONVERGENCE)
 def test_column_collapse_convergence_of_seed_means(material, a, cells):
     """The mean runout over 5 lattice seeds changes by <= 5 % from L0/dx = cells to 2 cells
@@ -179,6 +181,7 @@ def test_column_collapse_convergence_of_seed_means(material, a, cells):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # about 6 min on an idle core; the L0/80 run is most of it
 def test_resolved_cooperativity_length_converges():
     """Why NGF's a = 1 runout falls from L0/dx = 40 to 80 with Haeri's A = 0.48: its
     cooperativity length A d = 0.14 mm is below every cell, so the model is local mu(I)
