@@ -17,16 +17,16 @@ MODEL = ROOT / "models" / "reference"
 STEPS = 90
 # Example 2 (mild slope). Whether feedback on the projected simulator state ends closer to the
 # target than open loop is a property of the model, not of the wiring: with the models before
-# it did (this test asserted it); with the base model (exact-SVD data, 24 Dec) it did not,
-# 4.954e-3 against 4.032e-3 m, and with the present reference model (fine-tuned on the
-# targets' motion families, 25 Dec) it does not either, 4.496e-3 against 3.232e-3 m (A-D of
-# these two runs; the lock-step loop is deterministic, so the test reproduces them), its
-# subspace tracking error larger too (RMS 27.5 against 19.5 mm). So that claim is a strict
-# xfail, which shows a model that brings it back; the wiring (u = clip(u_bar + fb),
-# |fb| <= max_feedback, the same plan in both modes, the simulator applying the command) is
-# asserted below, and the sign and layout of the gains by the known answers of
-# src/gran_ddp/test (feedback brings a disturbed toy system closer to its nominal than open
-# loop).
+# 24 Dec it did; with the two models trained on the A = 0.48 data of gran_sim-1156e80d8924 it
+# did not (the base of 24 Dec 4.954e-3 against 4.032e-3 m, its fine-tuning of 25 Dec 4.496e-3
+# against 3.232e-3 m; this was a strict xfail then), and with the present reference model
+# (fine-tuned on the targets' motion families, A = 2.4 data of gran_sim-01e42c069a68, 25 Dec)
+# it does again: 2.386e-3 against 5.013e-3 m, the subspace tracking error RMS 25.1 against
+# 46.1 mm (A-D of these two runs; the lock-step loop is deterministic, so the test reproduces
+# them). The wiring (u = clip(u_bar + fb), |fb| <= max_feedback, the same plan in both
+# modes, the simulator applying the command) is asserted below, and the sign and layout of
+# the gains by the known answers of src/gran_ddp/test (feedback brings a disturbed toy system
+# closer to its nominal than open loop).
 TARGET = "example2"
 pytestmark = pytest.mark.skipif(not (MODEL / "metadata.json").is_file(),
                                 reason="reference model missing")
@@ -112,8 +112,6 @@ def test_both_modes_execute_the_same_plan(runs):
     assert max(abs(c.feedback) for c in fb.values()) <= PlannerConfig().max_feedback + 1e-12
 
 
-@pytest.mark.xfail(strict=True, reason="with the present reference model feedback ends at "
-                   "4.496e-3 m on example2 against 3.232e-3 m open loop (model, not wiring)")
 def test_feedback_ends_closer_to_target_than_open_loop(runs):
     from gran_ddp.targets import load_target
     target = load_target(TARGET).positions

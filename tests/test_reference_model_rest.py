@@ -4,10 +4,11 @@ rest stays at rest.
 The start is a target cloud of the presets (the simulator's sand after it settled, box at
 rest) repeated over the C+1 history frames, i.e. zero velocity; the command is zero for 60
 frames (1 s). The true answer is no motion: the simulator's settled layers move < 1 mm/s
-(gran_sim's settled-layer validation). The learned model creeps: 4.35 mm (example1) and
-9.80 mm (example2) over the second (the base model it was fine-tuned from, models/base:
-4.82 / 12.61 mm, README "What the model gets wrong"; the model before that, trained on the
-ti.svd data: 2.62 / 5.22 mm; the APIC-data model: 6.78 / 2.58 mm). The bound of the passing
+(gran_sim's settled-layer validation). The learned model creeps: 4.64 mm (example1) and
+7.29 mm (example2) over the second (the base model it was fine-tuned from, models/base:
+3.00 / 9.74 mm, README "What the model gets wrong"; the pair before, trained on the A = 0.48
+data: 4.35 / 9.80 and 4.82 / 12.61 mm; the model trained on the ti.svd data: 2.62 / 5.22 mm;
+the APIC-data model: 6.78 / 2.58 mm). The bound of the passing
 test, 15 mm (10 mm until the base model), sits above that so that the test
 fails on a model that drifts worse (a broken normalisation, a diverged training), and the
 strict xfail keeps the physical answer in view: it passes, and so fails as xfail, once a
@@ -55,10 +56,10 @@ def test_reference_model_keeps_resting_sand_within_15_mm_per_second(name):
     creep = _creep_mm(name)
     assert np.isfinite(creep) and creep < 15.0, (
         f"{name}: the reference model moves resting sand by {creep:.2f} mm in 1 s of zero "
-        "command (committed model: 4.35 / 9.80 mm; bound 15 mm)")
+        "command (committed model: 4.64 / 7.29 mm; bound 15 mm)")
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the reference model creeps 4.3-9.8 mm "
+@pytest.mark.xfail(strict=True, reason="known defect: the reference model creeps 4.6-7.3 mm "
                    "per second at rest (README, 'What the model gets wrong')")
 @pytest.mark.parametrize("name", PRESETS)
 def test_reference_model_keeps_resting_sand_at_rest(name):
